@@ -1,0 +1,328 @@
+"""Image output for Brass: clamp, quantise and write/read images with OpenImageIO.
+
+All image writing in the project goes through this module (spec: scene.md, "Output").
+
+* Float formats (EXR, TIFF) store the unclamped linear values as float32 (pixel type
+  FLOAT, not half), so float32 values round-trip exactly, including values > 1 and < 0.
+* 8-bit formats (PNG, JPEG) store ``round(255 * clamp(v, 0, 1))`` per channel, no gamma
+  (``quantization="round"``, the spec). ``quantization="truncate"`` reproduces the seed
+  renderer: ``min(255, 255 * v)`` truncated to an integer (negative -> 0). Exact halves
+  round up. NaN -> 0 in both modes. Arithmetic is done in float64.
+* JPEG is written at quality 95 with 4:4:4 chroma (no subsampling).
+
+Metadata
+--------
+The caller passes a flat dict ``str -> str | int | float``; each entry is written as an
+image attribute (``ImageSpec.attribute``). What survives a write/read round trip
+(checked against OpenImageIO 3.2):
+
+* EXR: every entry, with its type (str, int, float).
+* PNG: every entry, as a text chunk, so values read back as **strings** (int/float values
+  are written as ``str(value)``; PNG has no typed metadata).
+* TIFF and JPEG: only the standard tags OIIO maps, e.g. ``Software``,
+  ``ImageDescription``, ``Artist``, ``Copyright``, ``DateTime``; custom keys such as
+  ``brass:scene_sha256`` are dropped.
+
+``read_image`` returns every attribute OIIO reports for the file, so the dict also holds
+format-specific entries (``oiio:ColorSpace``, ``compression``, ...), and OIIO adds a
+``DateTime`` (the write time) to EXR and TIFF files unless the caller gives one.
+
+Writing is atomic: the image goes to a temporary file in the destination directory,
+which is fsynced and then ``os.replace``-d onto the destination; on failure the temporary
+file is removed and the destination is left untouched.
+
+Errors: a bad format, image, quantisation mode or metadata value raises ``ValueError``;
+a failure inside OpenImageIO raises ``ValueError`` naming the format and quoting OIIO's
+error text.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+__all__ = [
+    "FORMATS",
+    "ImageFormat",
+    "encode_image",
+    "format_from_path",
+    "quantize",
+    "read_image",
+    "write_image",
+]
+
+JPEG_QUALITY = 95
+# No chroma subsampling: renders have sharp coloured edges (4:2:0 smears them).
+JPEG_SUBSAMPLING = "4:4:4"
+QUANTIZATION_MODES = ("round", "truncate")
+
+
+@dataclass(frozen=True)
+class ImageFormat:
+    name: str
+    extension: str
+    content_type: str
+    is_float: bool
+
+
+FORMATS: dict[str, ImageFormat] = {
+    "png": ImageFormat("png", ".png", "image/png", False),
+    "jpg": ImageFormat("jpg", ".jpg", "image/jpeg", False),
+    "exr": ImageFormat("exr", ".exr", "image/x-exr", True),
+    "tiff": ImageFormat("tiff", ".tiff", "image/tiff", True),
+}
+
+# OpenImageIO's plugin names for our formats.
+_OIIO_FORMAT = {"png": "png", "jpg": "jpeg", "exr": "openexr", "tiff": "tiff"}
+
+_EXTENSIONS = {
+    ".png": "png",
+    ".jpg": "jpg",
+    ".jpeg": "jpg",
+    ".exr": "exr",
+    ".tif": "tiff",
+    ".tiff": "tiff",
+}
+
+_ALIASES = {"jpeg": "jpg", "tif": "tiff", "openexr": "exr"}
+
+_SUPPORTED_TEXT = ", ".join(_EXTENSIONS)
+
+
+def _normalize_format(format: str) -> str:
+    if not isinstance(format, str):
+        raise ValueError(f"image format must be a string, got {format!r}")
+    key = format.lower().lstrip(".")
+    key = _ALIASES.get(key, key)
+    if key not in FORMATS:
+        raise ValueError(f"unsupported image format {format!r}; supported: {', '.join(FORMATS)}")
+    return key
+
+
+def format_from_path(path: str | os.PathLike) -> str:
+    """The format key ("png", "jpg", "exr", "tiff") for ``path``'s extension."""
+    ext = Path(path).suffix.lower()
+    try:
+        return _EXTENSIONS[ext]
+    except KeyError:
+        raise ValueError(
+            f"cannot tell the image format of {os.fspath(path)!r} from its extension "
+            f"{ext!r}; supported extensions: {_SUPPORTED_TEXT}"
+        ) from None
+
+
+def _check_image(image) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must have shape (H, W, 3), got {image.shape}")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"image must not be empty, got shape {image.shape}")
+    if not np.issubdtype(image.dtype, np.floating):
+        raise ValueError(f"image must be a float array, got dtype {image.dtype}")
+    return image
+
+
+def quantize(image: np.ndarray, mode: str = "round") -> np.ndarray:
+    """Float (H, W, 3) linear values -> uint8 display values.
+
+    ``"round"`` (spec): ``round(255 * clamp(v, 0, 1))``, halves rounding up.
+    ``"truncate"`` (the seed): ``min(255, 255 * v)`` truncated; negative -> 0.
+    NaN -> 0 in both modes.
+    """
+    image = _check_image(image)
+    if mode not in QUANTIZATION_MODES:
+        raise ValueError(
+            f"unknown quantization mode {mode!r}; expected one of {QUANTIZATION_MODES}"
+        )
+    # clamp(v, 0, 1) * 255 equals min(255, 255 * v) for v >= 0, so both modes clamp
+    # first (no overflow for huge values); clip keeps NaN, which becomes 0.
+    v = np.clip(image.astype(np.float64), 0.0, 1.0) * 255.0
+    v[np.isnan(v)] = 0.0
+    q = np.floor(v + 0.5) if mode == "round" else np.floor(v)
+    return q.astype(np.uint8)
+
+
+def _check_metadata(metadata: dict | None) -> dict:
+    if metadata is None:
+        return {}
+    if not isinstance(metadata, dict):
+        raise ValueError(f"metadata must be a dict, got {type(metadata).__name__}")
+    out = {}
+    for key, value in metadata.items():
+        if not isinstance(key, str) or not key:
+            raise ValueError(f"metadata keys must be non-empty strings, got {key!r}")
+        if isinstance(value, bool):
+            value = int(value)
+        elif isinstance(value, np.generic):
+            value = value.item()
+        if not isinstance(value, str | int | float):
+            raise ValueError(
+                f"metadata value for {key!r} must be str, int or float, got {type(value).__name__}"
+            )
+        out[key] = value
+    return out
+
+
+def _write_file(path: str, image: np.ndarray, fmt: str, metadata: dict, quantization: str) -> None:
+    """Write ``image`` to ``path`` (not atomic; callers use a temporary path)."""
+    info = FORMATS[fmt]
+    height, width, _ = image.shape
+    if info.is_float:
+        pixels = np.ascontiguousarray(image, dtype=np.float32)
+        spec = oiio.ImageSpec(width, height, 3, "float")
+    else:
+        pixels = np.ascontiguousarray(quantize(image, quantization))
+        spec = oiio.ImageSpec(width, height, 3, "uint8")
+    for key, value in metadata.items():
+        if fmt == "png" and not isinstance(value, str):
+            value = str(value)  # PNG text chunks hold strings only
+        spec.attribute(key, value)
+    if fmt == "jpg":
+        spec.attribute("Compression", f"jpeg:{JPEG_QUALITY}")
+        spec.attribute("jpeg:subsampling", JPEG_SUBSAMPLING)
+
+    out = oiio.ImageOutput.create(_OIIO_FORMAT[fmt])
+    if out is None:
+        raise ValueError(f"{fmt}: OpenImageIO has no writer: {oiio.geterror()}")
+    try:
+        if not out.open(path, spec):
+            raise ValueError(f"{fmt}: cannot open {path!r} for writing: {out.geterror()}")
+        if not out.write_image(pixels):
+            raise ValueError(f"{fmt}: cannot write {path!r}: {out.geterror()}")
+    finally:
+        closed = out.close()
+    if not closed:
+        raise ValueError(f"{fmt}: cannot finish writing {path!r}: {out.geterror()}")
+
+
+def write_image(
+    path: str | os.PathLike,
+    image: np.ndarray,
+    *,
+    format: str | None = None,
+    metadata: dict | None = None,
+    quantization: str = "round",
+) -> None:
+    """Write ``image`` (float (H, W, 3), linear) to ``path`` atomically.
+
+    ``format`` defaults to the one ``path``'s extension names. ``quantization``
+    ("round" or "truncate") applies to 8-bit formats only. See the module docstring
+    for which metadata each format keeps.
+    """
+    path = os.fspath(path)
+    fmt = _normalize_format(format) if format is not None else format_from_path(path)
+    image = _check_image(image)
+    metadata = _check_metadata(metadata)
+    if quantization not in QUANTIZATION_MODES:
+        raise ValueError(
+            f"unknown quantization mode {quantization!r}; expected one of {QUANTIZATION_MODES}"
+        )
+
+    directory, name = os.path.split(os.path.abspath(path))
+    # Same directory (so os.replace is atomic), hidden, and with the format's
+    # extension so nothing mistakes it for a finished image of another type.
+    tmp = os.path.join(directory, f".{name}.{uuid.uuid4().hex}.tmp{FORMATS[fmt].extension}")
+    try:
+        _write_file(tmp, image, fmt, metadata, quantization)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def encode_image(
+    image: np.ndarray,
+    format: str,
+    *,
+    metadata: dict | None = None,
+    quantization: str = "round",
+) -> bytes:
+    """The bytes of ``image`` encoded as a ``format`` file (same rules as write_image)."""
+    fmt = _normalize_format(format)
+    image = _check_image(image)
+    metadata = _check_metadata(metadata)
+    if quantization not in QUANTIZATION_MODES:
+        raise ValueError(
+            f"unknown quantization mode {quantization!r}; expected one of {QUANTIZATION_MODES}"
+        )
+    # The Python binding has no in-memory IOProxy: go through a private temp dir.
+    with tempfile.TemporaryDirectory(prefix="brass-encode-") as tmpdir:
+        path = os.path.join(tmpdir, "image" + FORMATS[fmt].extension)
+        _write_file(path, image, fmt, metadata, quantization)
+        with open(path, "rb") as f:
+            return f.read()
+
+
+def _sniff_format(data: bytes) -> str:
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return "png"
+    if data.startswith(b"\xff\xd8\xff"):
+        return "jpg"
+    if data.startswith(b"\x76\x2f\x31\x01"):
+        return "exr"
+    if data[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return "tiff"
+    raise ValueError(
+        f"cannot tell the image format of the given bytes; supported: {', '.join(FORMATS)}"
+    )
+
+
+def _read_file(path: str, fmt: str) -> tuple[np.ndarray, dict]:
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise ValueError(f"{fmt}: cannot open {path!r}: {oiio.geterror()}")
+    try:
+        if inp.format_name() != _OIIO_FORMAT[fmt]:
+            raise ValueError(f"{fmt}: {path!r} is a {inp.format_name()} file, not {fmt}")
+        spec = inp.spec()
+        nchannels = spec.nchannels
+        if nchannels != 1 and nchannels < 3:
+            raise ValueError(f"{fmt}: {path!r} has {nchannels} channels; expected 1 or >= 3")
+        pixels = inp.read_image(0, 0, 0, min(nchannels, 3), "float")
+        if pixels is None:
+            raise ValueError(f"{fmt}: cannot read {path!r}: {inp.geterror()}")
+        metadata = {attr.name: attr.value for attr in spec.extra_attribs}
+    finally:
+        inp.close()
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)
+    if pixels.shape[2] == 1:
+        pixels = np.repeat(pixels, 3, axis=2)
+    return np.ascontiguousarray(pixels), metadata
+
+
+def read_image(
+    path_or_bytes: str | os.PathLike | bytes, format: str | None = None
+) -> tuple[np.ndarray, dict]:
+    """Read an image: float32 (H, W, 3) pixels (8-bit formats scaled to [0, 1]) and
+    its metadata dict (every attribute OIIO reports; see the module docstring).
+
+    ``path_or_bytes`` is a path or the file's bytes; ``format`` defaults to the path's
+    extension or, for bytes, the file signature.
+    """
+    if isinstance(path_or_bytes, bytes | bytearray | memoryview):
+        data = bytes(path_or_bytes)
+        fmt = _normalize_format(format) if format is not None else _sniff_format(data)
+        with tempfile.TemporaryDirectory(prefix="brass-decode-") as tmpdir:
+            path = os.path.join(tmpdir, "image" + FORMATS[fmt].extension)
+            with open(path, "wb") as f:
+                f.write(data)
+            return _read_file(path, fmt)
+    path = os.fspath(path_or_bytes)
+    fmt = _normalize_format(format) if format is not None else format_from_path(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(path)
+    return _read_file(path, fmt)
