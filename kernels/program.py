@@ -1,0 +1,116 @@
+"""Building the OpenCL programs: one module, one cache.
+
+The kernel sources are real ``.cl`` files in ``kernels/cl/`` sharing
+``brass.h`` (as pyopencl keeps ``pyopencl/cl/``).  A program is specialised
+per scene at build time: a :class:`Features` value becomes ``-D`` build
+options made only from validated integers, so the code for what a scene
+lacks is compiled out and no scene text ever reaches the compiler.
+
+Built programs are cached per context and per feature set in this process;
+across processes pyopencl's binary cache (``PYOPENCL_CACHE_DIR``, by default
+under the user's cache directory) and PoCL's own (``POCL_CACHE_DIR``) make a
+second ``brass render`` of the same kind of scene skip the compiler.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from weakref import WeakKeyDictionary
+
+import pyopencl as cl
+
+__all__ = ["Features", "build_program", "kernel_source"]
+
+
+@dataclass(frozen=True)
+class Features:
+    """What a scene needs of the kernel; every field is a small validated integer."""
+
+    spheres: bool = True
+    planes: bool = True
+    triangles: bool = True
+    shadows: bool = True
+    max_depth: int = 16
+    spp_k: int = 1
+    many_lights: bool = True
+    fp64: bool = False
+    robust: bool = True
+
+    def __post_init__(self):
+        if not 0 <= self.max_depth <= 16:
+            raise ValueError(f"max_depth must be in 0..16, got {self.max_depth!r}")
+        if not 1 <= self.spp_k <= 16:
+            raise ValueError(f"spp_k must be in 1..16, got {self.spp_k!r}")
+
+    def build_options(self) -> list[str]:
+        flags = {
+            "BRASS_FP64": self.fp64,
+            "BRASS_ROBUST": self.robust,
+            "HAS_SPHERES": self.spheres,
+            "HAS_PLANES": self.planes,
+            "HAS_TRIANGLES": self.triangles,
+            "SHADOWS": self.shadows,
+            "MAX_DEPTH": self.max_depth,
+            "SPP_K": self.spp_k,
+            "MANY_LIGHTS": self.many_lights,
+        }
+        # int() of a bool or a range-checked int: only digits reach the compiler
+        return [f"-D{name}={int(value)}" for name, value in flags.items()]
+
+    def describe(self, n_spheres: int, n_planes: int, n_triangles: int, n_lights: int) -> str:
+        """The variant string reported in a job's stats."""
+        return (
+            f"spheres={n_spheres} planes={n_planes} triangles={n_triangles} "
+            f"lights={n_lights} shadows={int(self.shadows)} depth={self.max_depth} "
+            f"spp={self.spp_k**2} {'fp64' if self.fp64 else 'fp32'}"
+            f"{'' if self.robust else ' naive'}"
+        )
+
+
+_INCLUDE = re.compile(r'^#include "([A-Za-z0-9_]+\.h)"$', re.MULTILINE)
+
+
+@cache
+def kernel_source(name: str = "render.cl") -> str:
+    """The kernel's source with its local headers inlined.
+
+    Inlining keeps the text self-contained, so that the build caches, which
+    hash the source text, see a change to a header too.
+    """
+    base = resources.files("kernels").joinpath("cl")
+    text = base.joinpath(name).read_text()
+    return _INCLUDE.sub(lambda m: base.joinpath(m.group(1)).read_text(), text)
+
+
+_cache: WeakKeyDictionary[cl.Context, dict[tuple, cl.Program]] = WeakKeyDictionary()
+_lock = threading.Lock()
+
+
+def build_program(
+    ctx: cl.Context, features: Features, *, extra_options: tuple[str, ...] = ()
+) -> tuple[cl.Program, bool]:
+    """The program for ``features`` on ``ctx`` and whether this call built it.
+
+    ``extra_options`` are fixed compiler flags chosen by our own code (such as
+    ``-cl-fast-relaxed-math``), never user text.
+    """
+    key = (features, extra_options)
+    with _lock:
+        programs = _cache.setdefault(ctx, {})
+        program = programs.get(key)
+        if program is not None:
+            return program, False
+    if features.fp64 and any("cl_khr_fp64" not in d.extensions for d in ctx.devices):
+        raise RuntimeError(
+            "precision 'fp64' needs an OpenCL device with cl_khr_fp64; "
+            f"{ctx.devices[0].name} has none: use precision 'fp32'"
+        )
+    options = [*features.build_options(), "-cl-std=CL1.2", *extra_options]
+    program = cl.Program(ctx, kernel_source()).build(options=options)
+    with _lock:
+        programs[key] = program
+    return program, True
