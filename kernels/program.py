@@ -28,23 +28,32 @@ __all__ = ["Features", "build_program", "kernel_source"]
 
 @dataclass(frozen=True)
 class Features:
-    """What a scene needs of the kernel; every field is a small validated integer."""
+    """What a scene needs of the kernel; every field is a small validated integer.
+
+    The defaults are the generic kernel: every object kind compiled in, and
+    ``shadows``, ``max_depth`` and ``spp_k`` left as ``None``, which makes
+    them kernel arguments instead of constants.
+    """
 
     spheres: bool = True
     planes: bool = True
     triangles: bool = True
-    shadows: bool = True
-    max_depth: int = 16
-    spp_k: int = 1
+    shadows: bool | None = None
+    max_depth: int | None = None
+    spp_k: int | None = None
     many_lights: bool = True
     fp64: bool = False
     robust: bool = True
 
     def __post_init__(self):
-        if not 0 <= self.max_depth <= 16:
+        if self.max_depth is not None and not 0 <= self.max_depth <= 16:
             raise ValueError(f"max_depth must be in 0..16, got {self.max_depth!r}")
-        if not 1 <= self.spp_k <= 16:
+        if self.spp_k is not None and not 1 <= self.spp_k <= 16:
             raise ValueError(f"spp_k must be in 1..16, got {self.spp_k!r}")
+
+    @property
+    def specialised(self) -> bool:
+        return None not in (self.shadows, self.max_depth, self.spp_k)
 
     def build_options(self) -> list[str]:
         flags = {
@@ -59,15 +68,16 @@ class Features:
             "MANY_LIGHTS": self.many_lights,
         }
         # int() of a bool or a range-checked int: only digits reach the compiler
-        return [f"-D{name}={int(value)}" for name, value in flags.items()]
+        return [f"-D{name}={int(value)}" for name, value in flags.items() if value is not None]
 
-    def describe(self, n_spheres: int, n_planes: int, n_triangles: int, n_lights: int) -> str:
+    def describe(self, n_spheres: int, n_planes: int, n_triangles: int, n_lights: int,
+                 shadows: bool, max_depth: int, spp: int) -> str:  # fmt: skip
         """The variant string reported in a job's stats."""
         return (
             f"spheres={n_spheres} planes={n_planes} triangles={n_triangles} "
-            f"lights={n_lights} shadows={int(self.shadows)} depth={self.max_depth} "
-            f"spp={self.spp_k**2} {'fp64' if self.fp64 else 'fp32'}"
-            f"{'' if self.robust else ' naive'}"
+            f"lights={n_lights} shadows={int(shadows)} depth={max_depth} spp={spp} "
+            f"{'fp64' if self.fp64 else 'fp32'}"
+            f"{'' if self.robust else ' naive'}{'' if self.specialised else ' generic'}"
         )
 
 

@@ -219,7 +219,8 @@ class Renderer:
                 np.int32(len(packed.triangle_mat)),
                 buf(packed.materials, real), buf(packed.lights, real),
                 np.int32(len(scene.lights)), buf(packed.camera, real),
-                np.int32(width), np.int32(height),
+                np.int32(width), np.int32(height), np.int32(scene.render.max_depth),
+                np.int32(scene.render.grid), np.int32(scene.render.shadows),
             ]  # fmt: skip
             out = cl.Buffer(self.context, mf.WRITE_ONLY, image.nbytes)
             kernel = cl.Kernel(program, "render")
@@ -254,7 +255,8 @@ class Renderer:
             "device": self.device_name,
             "kernel": feats.describe(
                 len(packed.spheres), len(packed.plane_mat), len(packed.triangle_mat),
-                len(scene.lights),
+                len(scene.lights), scene.render.shadows and bool(scene.lights),
+                scene.render.max_depth, scene.render.samples_per_pixel,
             ),  # fmt: skip
         }
         return RenderResult(image, stats)

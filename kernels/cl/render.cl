@@ -16,6 +16,24 @@
 
 #include "brass.h"
 
+// A generic build leaves depth, samples and shadows to the kernel's
+// arguments; a specialised one fixes them, so the compiler folds them away.
+#ifdef MAX_DEPTH
+#define DEPTH_LIMIT MAX_DEPTH
+#else
+#define DEPTH_LIMIT max_depth
+#endif
+#ifdef SPP_K
+#define GRID SPP_K
+#else
+#define GRID spp_k
+#endif
+#ifdef SHADOWS
+#define CAST_SHADOWS SHADOWS
+#else
+#define CAST_SHADOWS shadows
+#endif
+
 typedef struct {
     global const real4 *spheres;
     global const int *sphere_mat;
@@ -59,14 +77,12 @@ inline Hit nearest_hit(const Geometry *g, real3 o, real3 d, real t_max, Skip ski
     return hit;
 }
 
-#if SHADOWS
 /* Tell whether any surface lies on the ray within (0, t_max). */
 inline int occluded(const Geometry *g, real3 o, real3 d, real t_max, Skip skip) {
     // NOTE: the nearest-hit search doubles as the any-hit query here; the
     // acceleration structure brings a first-hit exit later.
     return nearest_hit(g, o, d, t_max, skip).kind != KIND_NONE;
 }
-#endif
 
 /* The outward geometric normal (unit length) of the primitive at p. */
 inline real3 geometric_normal(const Geometry *g, Hit hit, real3 p) {
@@ -110,12 +126,13 @@ inline Skip leaving(Hit hit, real3 ng, real3 d) {
 
 /* Trace one camera ray through up to MAX_DEPTH mirror bounces. */
 inline real3 trace(const Geometry *g, global const real4 *materials, global const real4 *lights,
-                   int n_lights, real3 background, real3 ambient, real3 o, real3 d) {
+                   int n_lights, real3 background, real3 ambient, real3 o, real3 d,
+                   int max_depth, int shadows) {
     real3 colour = (real3)(R(0));
     real3 weight = (real3)(R(1));
     Skip skip = {KIND_NONE, -1, 0};
 
-    for (int depth = 0; depth <= MAX_DEPTH; ++depth) {
+    for (int depth = 0; depth <= DEPTH_LIMIT; ++depth) {
         Hit hit = nearest_hit(g, o, d, T_FAR, skip);
         if (hit.kind == KIND_NONE) {
             colour += weight * background;
@@ -148,13 +165,13 @@ inline real3 trace(const Geometry *g, global const real4 *materials, global cons
             real3 l = to_light / dist;
             real ndl = dot(n, l);
             if (ndl <= R(0)) continue;
-#if SHADOWS
-            // Stop short of the light by pbrt's ShadowEpsilon, or go on forever
-            real t_max = lp.w != R(0) ? (R(1) - R(1e-4)) * dist : T_FAR;
-            Skip self = leaving(hit, ng, l);
-            real3 origin = offset_ray(p, dot(l, ng) < R(0) ? -ng : ng);
-            if (occluded(g, origin, l, t_max, self)) continue;
-#endif
+            if (CAST_SHADOWS) {
+                // Stop short of the light by pbrt's ShadowEpsilon, or go on forever
+                real t_max = lp.w != R(0) ? (R(1) - R(1e-4)) * dist : T_FAR;
+                Skip self = leaving(hit, ng, l);
+                real3 origin = offset_ray(p, dot(l, ng) < R(0) ? -ng : ng);
+                if (occluded(g, origin, l, t_max, self)) continue;
+            }
             real3 r = R(2) * ndl * n - l;
             // NOTE: pow(0, 0) is 1, as the spec's max(0, x)^0 = 1 requires
             real spec = pow(fmax(dot(r, v), R(0)), ka_n.w);
@@ -163,7 +180,7 @@ inline real3 trace(const Geometry *g, global const real4 *materials, global cons
         colour += weight * shade;
 
         // Follow the mirror ray while its weight and the depth budget allow
-        if (depth == MAX_DEPTH || kd_kr.w == R(0)) break;
+        if (depth == DEPTH_LIMIT || kd_kr.w == R(0)) break;
         weight *= kd_kr.w;
         d = d - R(2) * dot(d, n) * n;
         skip = leaving(hit, ng, d);
@@ -177,7 +194,7 @@ kernel void render(global const real4 *spheres, global const int *sphere_mat, in
                    global const real4 *triangles, global const int *triangle_mat,
                    int n_triangles, global const real4 *materials, global const real4 *lights,
                    int n_lights, global const real4 *camera, int width, int height,
-                   global float *image) {
+                   int max_depth, int spp_k, int shadows, global float *image) {
     int x = get_global_id(0);
     int y = get_global_id(1);
     if (x >= width || y >= height) return;
@@ -193,15 +210,16 @@ kernel void render(global const real4 *spheres, global const int *sphere_mat, in
 
     // Average the k x k regular grid of samples, offsets (i + 0.5) / k
     real3 sum = (real3)(R(0));
-    for (int sy = 0; sy < SPP_K; ++sy) {
-        for (int sx = 0; sx < SPP_K; ++sx) {
-            real u = R(2) * (x + (sx + R(0.5)) / SPP_K) / width - R(1);
-            real w = R(1) - R(2) * (y + (sy + R(0.5)) / SPP_K) / height;
+    for (int sy = 0; sy < GRID; ++sy) {
+        for (int sx = 0; sx < GRID; ++sx) {
+            real u = R(2) * (x + (sx + R(0.5)) / GRID) / width - R(1);
+            real w = R(1) - R(2) * (y + (sy + R(0.5)) / GRID) / height;
             real3 d = normalize(forward + u * right + w * up);
-            sum += trace(&g, materials, lights, n_lights, background, ambient, origin, d);
+            sum += trace(&g, materials, lights, n_lights, background, ambient, origin, d,
+                         max_depth, shadows);
         }
     }
-    real3 c = sum / (SPP_K * SPP_K);
+    real3 c = sum / (GRID * GRID);
     size_t i = 3 * ((size_t)y * width + x);
     image[i] = (float)c.x;
     image[i + 1] = (float)c.y;
