@@ -20,6 +20,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     Strict,
@@ -28,6 +29,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
 __all__ = [
     "Camera",
@@ -56,10 +58,40 @@ Real = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 """A finite JSON number (ints accepted, strings and booleans refused)."""
 
 Int = Annotated[int, Strict()]
-Vec3 = tuple[Real, Real, Real]
-RGB = tuple[
-    Annotated[Real, Field(ge=0)], Annotated[Real, Field(ge=0)], Annotated[Real, Field(ge=0)]
-]
+"""A JSON integer: ``1.0``, ``1.5``, ``"2"`` and ``true`` are all refused."""
+
+
+def _triple(what: str):
+    """Refuse anything but a list of exactly 3 items with one error at the list itself."""
+
+    def check(v: Any) -> Any:
+        # Any sized sequence (a list from JSON; a tuple or numpy array from Python code).
+        sized = hasattr(v, "__len__") and not isinstance(v, (str, bytes, dict))
+        if not sized or len(v) != 3:
+            got = f"{len(v)} items" if sized else _json_type(v)
+            raise PydanticCustomError("triple", f"must be a list of 3 {what}, got {got}")
+        return v
+
+    return BeforeValidator(check)
+
+
+def _json_type(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, (int, float)):
+        return "a number"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, dict):
+        return "an object"
+    return type(v).__name__
+
+
+Vec3 = Annotated[tuple[Real, Real, Real], _triple("numbers")]
+_Channel = Annotated[Real, Field(ge=0)]
+RGB = Annotated[tuple[_Channel, _Channel, _Channel], _triple("numbers (r, g, b)")]
 Name = Annotated[str, Strict(), Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
 
 
@@ -173,7 +205,7 @@ def _degenerate(v0, v1, v2) -> bool:
 
 class Triangle(_Model):
     type: Literal["triangle"]
-    vertices: tuple[Vec3, Vec3, Vec3]
+    vertices: Annotated[tuple[Vec3, Vec3, Vec3], _triple("vertices")]
     material: Name
 
     @field_validator("vertices")
@@ -189,7 +221,9 @@ class Mesh(_Model):
 
     type: Literal["mesh"]
     vertices: Annotated[list[Vec3], Field(min_length=3)]
-    faces: Annotated[list[tuple[Int, Int, Int]], Field(min_length=1)]
+    faces: Annotated[
+        list[Annotated[tuple[Int, Int, Int], _triple("vertex indices")]], Field(min_length=1)
+    ]
     material: Name
 
     @model_validator(mode="after")
@@ -241,8 +275,14 @@ class Output(_Model):
     format: Literal["png", "exr", "tiff", "jpg"] = "png"
 
 
+def _version_int(v: Any) -> Any:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise PydanticCustomError("version", f"must be the integer 1, got {_shown(v)}")
+    return v
+
+
 class Scene(_Model):
-    version: Literal[1]
+    version: Annotated[Literal[1], BeforeValidator(_version_int)]
     camera: Camera
     background: RGB = (0.0, 0.0, 0.0)
     ambient_light: RGB = (1.0, 1.0, 1.0)
@@ -255,19 +295,30 @@ class Scene(_Model):
     @model_validator(mode="after")
     def _check_materials(self) -> Scene:
         table = presets()
-        for i, obj in enumerate(self.objects):
-            if obj.material not in self.materials and obj.material not in table:
-                raise _PathError(
-                    f"objects[{i}].material",
-                    f"unknown material {obj.material!r}: name one of the scene's materials "
-                    f"({', '.join(sorted(self.materials)) or 'none'}) or a preset "
-                    f"({', '.join(sorted(table))})",
-                )
+        unknown = [
+            (f"objects[{i}].material", obj.material)
+            for i, obj in enumerate(self.objects)
+            if obj.material not in self.materials and obj.material not in table
+        ]
+        if unknown:
+            own = ", ".join(sorted(self.materials)) or "none"
+            raise _PathError(
+                [
+                    (
+                        path,
+                        f"unknown material {name!r}: name one of the scene's materials ({own}) "
+                        f"or a preset ({', '.join(table)})",
+                    )
+                    for path, name in unknown
+                ]
+            )
         return self
 
     def material(self, name: str) -> Material:
         """The material called ``name``: the scene's own entry wins over a preset."""
-        return self.materials.get(name) or presets()[name]
+        if name in self.materials:
+            return self.materials[name]
+        return presets()[name]
 
     @property
     def pixel_samples(self) -> int:
@@ -312,11 +363,15 @@ class SceneError(ValueError):
 
 
 class _PathError(ValueError):
-    """Raised inside a model validator to name a sub-field relative to the model."""
+    """Raised inside a model validator to name sub-fields relative to the model.
 
-    def __init__(self, path: str, message: str):
-        self.rel_path = path
-        super().__init__(message)
+    ``_PathError(path, message)`` names one field; ``_PathError([(path, message), ...])``
+    several, so that every bad field is reported at once.
+    """
+
+    def __init__(self, path: str | list[tuple[str, str]], message: str = ""):
+        self.items = [(path, message)] if isinstance(path, str) else list(path)
+        super().__init__("; ".join(f"{p}: {m}" for p, m in self.items))
 
 
 @dataclass(frozen=True)
@@ -351,28 +406,65 @@ def _format_loc(loc: tuple) -> str:
     return out
 
 
+_TYPE_MESSAGES = {
+    "int_type": "must be an integer, written without a decimal point or exponent",
+    "float_type": "must be a number",
+    "bool_type": "must be true or false",
+    "string_type": "must be a string",
+    "list_type": "must be a list",
+    "tuple_type": "must be a list",
+    "dict_type": "must be an object",
+    "model_type": "must be an object",
+    "model_attributes_type": "must be an object",
+    "finite_number": "must be a finite number (NaN, Infinity and overflows such as 1e999 are refused)",
+}
+
+
+def _shown(v: Any) -> str:
+    """A short JSON rendering of a bad input for an error message."""
+    try:
+        text = json.dumps(v, allow_nan=True, default=str)
+    except (TypeError, ValueError):
+        text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+_UNION_TAGS = {
+    "objects": "'sphere', 'plane', 'triangle' or 'mesh'",
+    "lights": "'point' or 'directional'",
+}
+
+
 def _message(err: dict) -> str:
     kind, ctx = err["type"], err.get("ctx") or {}
+    if kind in _TYPE_MESSAGES:
+        return f"{_TYPE_MESSAGES[kind]}, got {_shown(err.get('input'))}"
     if kind == "missing":
         return "is required"
     if kind == "extra_forbidden":
         return "is not a field of the scene document (unknown fields are refused)"
     if kind == "greater_than":
-        return f"must be > {ctx['gt']}"
+        return f"must be > {ctx['gt']:g}"
     if kind == "greater_than_equal":
-        return f"must be ≥ {ctx['ge']}"
+        return f"must be ≥ {ctx['ge']:g}"
     if kind == "less_than":
-        return f"must be < {ctx['lt']}"
+        return f"must be < {ctx['lt']:g}"
     if kind == "less_than_equal":
-        return f"must be ≤ {ctx['le']}"
-    if kind == "finite_number":
-        return "must be a finite number"
+        return f"must be ≤ {ctx['le']:g}"
     if kind == "literal_error":
         return f"must be {ctx.get('expected')}"
     if kind in ("union_tag_invalid", "union_tag_not_found"):
-        return f"'type' must be one of {ctx.get('expected_tags')}"
-    if kind in ("too_short", "too_long") and "tuple" in err["msg"].lower():
-        return f"must have exactly {3} values" if "3" in err["msg"] else err["msg"]
+        tags = _UNION_TAGS.get(err["loc"][0] if err["loc"] else "", "")
+        got = f", got {ctx['tag']!r}" if kind == "union_tag_invalid" and "tag" in ctx else ""
+        return f"needs a 'type' field: one of {tags}{got}"
+    if kind == "string_pattern_mismatch":
+        return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
+    if kind in ("string_too_short", "string_too_long"):
+        return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
+    if kind == "too_short":
+        return f"must have at least {ctx.get('min_length')} items"
+    if kind == "too_long":
+        return f"must have at most {ctx.get('max_length')} items"
     if kind == "value_error":
         return str(ctx.get("error", err["msg"]))
     return err["msg"]
@@ -384,11 +476,10 @@ def _errors_of(exc: ValidationError) -> list[FieldError]:
         path = _format_loc(err["loc"])
         error = (err.get("ctx") or {}).get("error")
         if isinstance(error, _PathError):
-            path = f"{path}.{error.rel_path}" if path else error.rel_path
-            message = str(error)
+            for rel, message in error.items:
+                errors.append(FieldError(f"{path}.{rel}" if path else rel, message))
         else:
-            message = _message(err)
-        errors.append(FieldError(path, message))
+            errors.append(FieldError(path, _message(err)))
     return errors
 
 
@@ -445,13 +536,17 @@ def check_limits(scene: Scene, limits: SceneLimits) -> None:
         )
     if len(scene.lights) > limits.max_lights:
         errors.append(
-            FieldError("lights", f"{len(scene.lights)} lights exceed the limit of {limits.max_lights}")
+            FieldError(
+                "lights",
+                f"{len(scene.lights)} lights exceed the limit of {limits.max_lights} (max_lights)",
+            )
         )
     if len(scene.materials) > limits.max_materials:
         errors.append(
             FieldError(
                 "materials",
-                f"{len(scene.materials)} materials exceed the limit of {limits.max_materials}",
+                f"{len(scene.materials)} materials exceed the limit of {limits.max_materials} "
+                "(max_materials)",
             )
         )
     if errors:
