@@ -254,9 +254,13 @@ class Renderer:
             "mrays_per_s": rays / seconds / 1e6 if seconds > 0 else 0.0,
             "device": self.device_name,
             "kernel": feats.describe(
-                len(packed.spheres), len(packed.plane_mat), len(packed.triangle_mat),
-                len(scene.lights), scene.render.shadows and bool(scene.lights),
-                scene.render.max_depth, scene.render.samples_per_pixel,
+                len(packed.spheres),
+                len(packed.plane_mat),
+                len(packed.triangle_mat),
+                len(scene.lights),
+                scene.render.shadows and bool(scene.lights),
+                scene.render.max_depth,
+                scene.render.samples_per_pixel,
             ),  # fmt: skip
         }
         return RenderResult(image, stats)
