@@ -1,0 +1,121 @@
+"""The job record, its states and the store's errors (shared by every backend)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from enum import StrEnum
+
+__all__ = [
+    "Claim",
+    "ClaimRecord",
+    "IdempotencyConflict",
+    "InvalidCursor",
+    "InvalidTransition",
+    "Job",
+    "JobNotFound",
+    "JobStatus",
+    "FINISHED",
+    "iso_utc",
+]
+
+
+class JobStatus(StrEnum):
+    """A ``str`` enum: ``JobStatus.QUEUED == "queued"``."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+FINISHED = frozenset({JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED})
+"""Terminal states: nothing changes a job in one of these (except image expiry)."""
+
+
+class IdempotencyConflict(Exception):
+    """The Idempotency-Key was used before with another request body."""
+
+
+class JobNotFound(Exception):
+    """No job with that id."""
+
+
+class InvalidTransition(Exception):
+    """The job's state does not allow the operation (e.g. cancelling a finished job)."""
+
+
+class InvalidCursor(ValueError):
+    """A list cursor that this store did not hand out."""
+
+
+def iso_utc(value: datetime | None) -> str | None:
+    """``2026-12-13T22:00:00.123Z`` (UTC, millisecond precision), or None."""
+    if value is None:
+        return None
+    return value.astimezone(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+@dataclass(frozen=True)
+class Job:
+    id: str
+    status: JobStatus
+    priority: int
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    attempts: int
+    max_attempts: int
+    progress: float
+    error: str | None
+    stats: dict | None
+    scene: dict
+    output_format: str
+    idempotency_key: str | None
+    body_sha256: str
+    worker_id: str | None
+    image_key: str | None
+    expired: bool
+
+    @property
+    def finished(self) -> bool:
+        return self.status in FINISHED
+
+    def to_api(self) -> dict:
+        """The job as ``shared/spec/api.md`` shows it."""
+        base = f"/v1/jobs/{self.id}"
+        return {
+            "id": self.id,
+            "status": self.status.value,
+            "progress": self.progress,
+            "priority": self.priority,
+            "created_at": iso_utc(self.created_at),
+            "started_at": iso_utc(self.started_at),
+            "finished_at": iso_utc(self.finished_at),
+            "attempts": self.attempts,
+            "error": self.error,
+            "stats": self.stats,
+            "links": {"self": base, "image": f"{base}/image"},
+        }
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A worker's hold on a running job; ``attempt`` fences every write it makes."""
+
+    job: Job
+    attempt: int
+
+
+@dataclass(frozen=True)
+class ClaimRecord:
+    """One row of the claims log: every claim ever made, and how it ended."""
+
+    job_id: str
+    attempt: int
+    worker_id: str
+    claimed_at: datetime
+    ended_at: datetime | None
+    outcome: str | None
+    """None while the claim holds; else succeeded, failed, cancelled, released or expired."""

@@ -1,0 +1,107 @@
+"""The job store's tables, as SQLAlchemy Core metadata.
+
+This is what the code queries; the migrations in ``jobs/migrations/versions`` create
+it (they spell the tables out themselves, so that an old migration never changes when
+this file does). ``tests/jobs/test_migrations.py`` checks the two agree.
+
+The table *is* the queue: ``status = 'queued'`` rows ordered by priority (highest
+first), then ``seq`` (insertion order, i.e. oldest first). ``job_claims`` logs every
+claim ever made, one row per ``(job_id, attempt)``.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+import sqlalchemy as sa
+from sqlalchemy.types import TypeDecorator
+
+__all__ = ["UTCDateTime", "claims", "jobs", "metadata"]
+
+
+class UTCDateTime(TypeDecorator):
+    """A timezone-aware UTC datetime on every backend.
+
+    PostgreSQL stores ``timestamptz``. SQLite has no timestamp type: SQLAlchemy stores
+    a fixed-width ISO string, which compares correctly as text as long as every value
+    is in the same zone, so values are converted to UTC and stored naive, and read
+    back as aware UTC datetimes.
+    """
+
+    impl = sa.DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect):
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"naive datetime {value!r}: the job store takes aware UTC times")
+        value = value.astimezone(UTC)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect):
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+metadata = sa.MetaData()
+
+STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+_status_check = "status IN (" + ", ".join(f"'{s}'" for s in STATUSES) + ")"
+
+# SQLite only auto-increments an INTEGER PRIMARY KEY (its rowid).
+BigSerial = sa.BigInteger().with_variant(sa.Integer(), "sqlite")
+
+jobs = sa.Table(
+    "jobs",
+    metadata,
+    sa.Column("seq", BigSerial, primary_key=True, autoincrement=True),
+    sa.Column("id", sa.String(32), nullable=False),
+    sa.Column("status", sa.String(16), nullable=False),
+    sa.Column("priority", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("created_at", UTCDateTime, nullable=False),
+    sa.Column("started_at", UTCDateTime),
+    sa.Column("finished_at", UTCDateTime),
+    # attempts: claims so far (the fencing token of the current one); releases:
+    # claims handed back on shutdown, which do not count against max_attempts.
+    sa.Column("attempts", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("releases", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("max_attempts", sa.Integer, nullable=False),
+    sa.Column("progress", sa.Float, nullable=False, server_default="0"),
+    sa.Column("error", sa.Text),
+    sa.Column("stats", sa.JSON),
+    sa.Column("scene", sa.JSON, nullable=False),
+    sa.Column("output_format", sa.String(8), nullable=False),
+    sa.Column("idempotency_key", sa.String(255)),
+    sa.Column("body_sha256", sa.String(64), nullable=False),
+    sa.Column("worker_id", sa.String(255)),
+    sa.Column("lease_expires_at", UTCDateTime),
+    sa.Column("heartbeat_at", UTCDateTime),
+    sa.Column("image_key", sa.String(128)),
+    sa.Column("expired", sa.Boolean, nullable=False, server_default=sa.false()),
+    sa.CheckConstraint(_status_check, name="ck_jobs_status"),
+    sa.UniqueConstraint("id", name="uq_jobs_id"),
+    sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),
+    sa.Index("ix_jobs_queue", "status", "priority", "seq"),
+    sa.Index("ix_jobs_lease", "status", "lease_expires_at"),
+    sa.Index("ix_jobs_finished", "status", "finished_at"),
+)
+
+claims = sa.Table(
+    "job_claims",
+    metadata,
+    sa.Column("id", BigSerial, primary_key=True, autoincrement=True),
+    sa.Column(
+        "job_id",
+        sa.String(32),
+        sa.ForeignKey("jobs.id", ondelete="CASCADE", name="fk_job_claims_job_id"),
+        nullable=False,
+    ),
+    sa.Column("attempt", sa.Integer, nullable=False),
+    sa.Column("worker_id", sa.String(255), nullable=False),
+    sa.Column("claimed_at", UTCDateTime, nullable=False),
+    sa.Column("ended_at", UTCDateTime),
+    sa.Column("outcome", sa.String(16)),
+    sa.UniqueConstraint("job_id", "attempt", name="uq_job_claims_job_attempt"),
+)
