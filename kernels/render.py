@@ -57,6 +57,9 @@ class Packed:
     materials: np.ndarray  # (3m, 4)
     lights: np.ndarray  # (2l, 4)
     camera: np.ndarray  # (6, 4)
+    sphere_ids: np.ndarray  # flattened document index of each sphere
+    plane_ids: np.ndarray
+    triangle_ids: np.ndarray
 
 
 def _unit(v) -> np.ndarray:
@@ -88,11 +91,17 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
         return names[name]
 
     spheres, sphere_mat, planes, plane_mat, tris, tri_mat = [], [], [], [], [], []
+    sphere_ids, plane_ids, tri_ids = [], [], []
+    flat = 0  # the primitive's number in document order, meshes expanded
     for obj in scene.objects:
         if isinstance(obj, Sphere):
+            sphere_ids.append(flat)
+            flat += 1
             spheres.append([*(np.asarray(obj.center) - shift), obj.radius])
             sphere_mat.append(material_index(obj.material))
         elif isinstance(obj, Plane):
+            plane_ids.append(flat)
+            flat += 1
             planes += [[*(np.asarray(obj.point) - shift), 0.0], [*_unit(obj.normal), 0.0]]
             plane_mat.append(material_index(obj.material))
         else:
@@ -104,6 +113,8 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
                 tris += [[*(a - shift), 0.0], [*(np.subtract(v1, a)), 0.0],
                          [*(np.subtract(v2, a)), 0.0]]  # fmt: skip
                 tri_mat.append(index)
+                tri_ids.append(flat)
+                flat += 1
 
     lights = []
     for light in scene.lights:
@@ -136,7 +147,7 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
 
     return Packed(
         arr(spheres), idx(sphere_mat), arr(planes), idx(plane_mat), arr(tris), idx(tri_mat),
-        arr(rows), arr(lights), arr(camera),
+        arr(rows), arr(lights), arr(camera), idx(sphere_ids), idx(plane_ids), idx(tri_ids),
     )  # fmt: skip
 
 
@@ -167,6 +178,49 @@ class Renderer:
         except cl.Error as exc:
             raise RenderError(f"cannot open the OpenCL device: {exc}") from exc
         self.device_name = self.device.name
+
+    def primary_hits(self, scene: Scene, *, robust: bool = True) -> np.ndarray:
+        """int32 (height, width): the primitive hit through each pixel centre, or -1.
+
+        Primitives are numbered as :func:`kernels.reference.primary_hits`
+        numbers them: objects in document order, a mesh expanding to its
+        non-degenerate faces.
+        """
+        packed = pack_scene(scene, camera_relative=robust)
+        feats = scene_features(scene, packed, robust=robust)
+        program, _ = build_program(self.context, feats)
+        real = np.float64 if feats.fp64 else np.float32
+        cam = scene.camera
+        ids = np.empty((cam.height, cam.width), dtype=np.int32)
+        out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, ids.nbytes)
+        kernel = cl.Kernel(program, "primary_hits")
+        # NOTE: the kernel does not own its arguments: keep them alive until it ran
+        args = [
+            self._buffer(packed.spheres, real), np.int32(len(packed.spheres)),
+            self._buffer(packed.planes, real), np.int32(len(packed.plane_mat)),
+            self._buffer(packed.triangles, real), np.int32(len(packed.triangle_mat)),
+            self._buffer(packed.camera, real), np.int32(cam.width), np.int32(cam.height), out,
+        ]  # fmt: skip
+        kernel.set_args(*args)
+        cl.enqueue_nd_range_kernel(self.queue, kernel, (cam.width, cam.height), None)
+        cl.enqueue_copy(self.queue, ids, out)
+        del args
+        # Map (kind, index within kind) to the document's flattened numbering
+        kind, index = ids >> 28, ids & ((1 << 28) - 1)
+        table = {1: packed.sphere_ids, 2: packed.plane_ids, 3: packed.triangle_ids}
+        result = np.full(ids.shape, -1, dtype=np.int32)
+        for k, flat in table.items():
+            sel = (ids >= 0) & (kind == k)
+            result[sel] = flat[index[sel]]
+        return result
+
+    def _buffer(self, a: np.ndarray, dtype) -> cl.Buffer:
+        # OpenCL refuses zero-sized buffers: pass one dummy element instead
+        data = np.ascontiguousarray(a, dtype=dtype)
+        if data.size == 0:
+            data = np.zeros(4, dtype=dtype)
+        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        return cl.Buffer(self.context, flags, hostbuf=data)
 
     def render(
         self,
@@ -200,13 +254,7 @@ class Renderer:
         width, height = cam.width, cam.height
         real = np.float64 if feats.fp64 else np.float32
         mf = cl.mem_flags
-
-        def buf(a: np.ndarray, dtype) -> cl.Buffer:
-            # OpenCL refuses zero-sized buffers: pass one dummy element instead
-            data = np.ascontiguousarray(a, dtype=dtype)
-            if data.size == 0:
-                data = np.zeros(4, dtype=dtype)
-            return cl.Buffer(self.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=data)
+        buf = self._buffer
 
         image = np.empty((height, width, 3), dtype=np.float32)
         try:

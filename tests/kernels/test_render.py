@@ -302,3 +302,15 @@ def test_empty_scene_is_background(renderer):
     doc["lights"] = []
     image = renderer.render(parse_scene(doc)).image
     np.testing.assert_array_equal(image, np.broadcast_to(np.float32([0.1, 0.12, 0.2]), image.shape))
+
+
+@pytest.mark.parametrize("case", ["triangle mesh shadows", "spp 16 everything"])
+def test_primary_hits_match_reference(renderer, case):
+    from kernels.reference import primary_hits
+
+    scene = parse_scene(feature_scenes()[case])
+    ours = renderer.primary_hits(scene)
+    theirs = primary_hits(scene)
+    # Hit/miss and the primitive hit agree on all but silhouette-grazing pixels
+    assert (ours != theirs).mean() <= 0.001
+    assert set(np.unique(ours)) == set(np.unique(theirs))
