@@ -1,0 +1,60 @@
+"""Route dependencies: the app's settings, job store and image store, and the token check."""
+
+from __future__ import annotations
+
+import secrets
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from jobs.images import ImageStore
+from jobs.store import JobStore
+from service.problems import Problem
+from service.settings import Settings
+
+__all__ = ["AuthDep", "ImagesDep", "SettingsDep", "StoreDep", "require_token"]
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_store(request: Request) -> JobStore:
+    return request.app.state.store
+
+
+def get_images(request: Request) -> ImageStore:
+    return request.app.state.images
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[JobStore, Depends(get_store)]
+ImagesDep = Annotated[ImageStore, Depends(get_images)]
+
+_bearer = HTTPBearer(
+    auto_error=False,
+    description="Needed on every /v1 call when the server has a token (BRASS_TOKEN).",
+)
+
+
+def require_token(
+    settings: SettingsDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    """With a token configured, refuse a request that does not carry it (401)."""
+    expected = settings.token_value
+    if expected is None:
+        return
+    if credentials is None:
+        detail = "this server needs an API token: send 'Authorization: Bearer <token>'"
+    elif not secrets.compare_digest(credentials.credentials.encode(), expected.encode()):
+        detail = "the bearer token is not valid for this server"
+    else:
+        return
+    raise Problem(
+        401, detail, type="unauthorized", headers={"WWW-Authenticate": 'Bearer realm="brass"'}
+    )
+
+
+AuthDep = Depends(require_token)

@@ -1,0 +1,109 @@
+"""The FastAPI application: ``create_app(settings)``."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+from fastapi import APIRouter, FastAPI
+from fastapi.openapi.utils import get_openapi
+from starlette.concurrency import run_in_threadpool
+
+import service
+from jobs.images import ImageStore
+from jobs.store import JobStore
+from jobs.worker import sweep_images
+from kernels.scene import Scene
+from service.api.deps import AuthDep
+from service.api.routes import health, jobs, metrics
+from service.metrics import RenderTotals
+from service.problems import install_handlers
+from service.schemas import ProblemOut
+from service.settings import Settings
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("brass.service")
+
+DESCRIPTION = """\
+Brass renders scene documents (a Phong ray tracer in OpenCL) in the background.
+POST a scene to `/v1/jobs`, follow the job at its `Location`, fetch its image from
+`/v1/jobs/{id}/image`. Errors are `application/problem+json` (RFC 9457).
+"""
+
+
+async def _expiry_loop(app: FastAPI) -> None:
+    settings: Settings = app.state.settings
+    while True:
+        try:
+            deleted = await run_in_threadpool(
+                sweep_images, app.state.store, app.state.images, settings.image_ttl_seconds
+            )
+            if deleted:
+                log.info("deleted %d expired or orphaned image(s)", deleted)
+        except Exception:  # keep expiring next time; a failure here must not stop the API
+            log.exception("image expiry failed")
+        await asyncio.sleep(settings.expiry_interval_seconds)
+
+
+@contextlib.asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    task = asyncio.create_task(_expiry_loop(app), name="brass-image-expiry")
+    try:
+        yield
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+def _openapi(app: FastAPI):
+    """FastAPI's document plus the scene document's schema and the problem shape."""
+
+    def build() -> dict:
+        if app.openapi_schema:
+            return app.openapi_schema
+        doc = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        for model, name in ((Scene, "Scene"), (ProblemOut, "Problem")):
+            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            schemas.update(schema.pop("$defs", {}))
+            schemas[name] = schema
+        app.openapi_schema = doc
+        return doc
+
+    return build
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    store: JobStore | None = None,
+    images: ImageStore | None = None,
+) -> FastAPI:
+    """The API over ``settings``' job store and image directory (created if need be)."""
+    settings = settings or Settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    app = FastAPI(
+        title="Brass",
+        version=service.__version__,
+        description=DESCRIPTION,
+        lifespan=_lifespan,
+    )
+    app.state.settings = settings
+    app.state.store = store or JobStore(settings.database)
+    app.state.images = images or ImageStore(settings.data_dir)
+    app.state.render_totals = RenderTotals()
+
+    install_handlers(app)
+    v1 = APIRouter(prefix="/v1", dependencies=[AuthDep])
+    v1.include_router(jobs.router)
+    app.include_router(v1)
+    app.include_router(health.router)
+    app.include_router(metrics.router)
+    app.openapi = _openapi(app)
+    return app

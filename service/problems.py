@@ -1,0 +1,132 @@
+"""Errors as ``application/problem+json`` (RFC 9457).
+
+Every error the API sends has ``type``, ``title``, ``status``, ``detail`` and
+``instance`` (the request path); a bad scene or bad query parameters add
+``errors``: ``[{"path": "objects[3].radius", "message": "must be > 0"}]``.
+
+Problem types are tag URIs (RFC 9457 §3.1.1 allows non-resolvable ones), listed in
+docs/service.md; errors that need no more than their HTTP status use ``about:blank``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from kernels.scene import FieldError, SceneError
+
+__all__ = ["PROBLEM_JSON", "Problem", "install_handlers", "problem_response", "problem_type"]
+
+PROBLEM_JSON = "application/problem+json"
+_TYPE_PREFIX = "tag:brass.render,2026:problems/"
+
+
+def problem_type(name: str) -> str:
+    return _TYPE_PREFIX + name
+
+
+class Problem(Exception):
+    """Raise inside a route to answer with a problem document."""
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        *,
+        type: str | None = None,
+        title: str | None = None,
+        errors: Iterable[FieldError] | None = None,
+        headers: Mapping[str, str] | None = None,
+    ):
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.type = problem_type(type) if type else "about:blank"
+        self.title = title or HTTPStatus(status).phrase
+        self.errors = list(errors) if errors is not None else None
+        self.headers = dict(headers or {})
+
+
+def problem_response(problem: Problem, instance: str | None = None) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": problem.type,
+        "title": problem.title,
+        "status": problem.status,
+        "detail": problem.detail,
+    }
+    if instance:
+        body["instance"] = instance
+    if problem.errors is not None:
+        body["errors"] = [{"path": e.path, "message": e.message} for e in problem.errors]
+    return JSONResponse(
+        body, status_code=problem.status, headers=problem.headers, media_type=PROBLEM_JSON
+    )
+
+
+def scene_problem(exc: SceneError) -> Problem:
+    n = len(exc.errors)
+    first = str(exc.errors[0]) if exc.errors else "invalid scene"
+    more = f" (and {n - 1} more)" if n > 1 else ""
+    return Problem(
+        422,
+        f"the scene was refused: {first}{more}",
+        type="invalid-scene",
+        title="Invalid scene document",
+        errors=exc.errors,
+    )
+
+
+def _loc_path(loc: tuple) -> str:
+    """FastAPI's ``("query", "limit")`` -> ``"query.limit"``; list indices as ``[i]``."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out
+
+
+def _request_validation_problem(exc: RequestValidationError) -> Problem:
+    errors = [
+        FieldError(_loc_path(tuple(e.get("loc", ()))), e.get("msg", "")) for e in exc.errors()
+    ]
+    detail = "; ".join(str(e) for e in errors) or "the request is not valid"
+    return Problem(
+        422, detail, type="invalid-request", title="Invalid request parameters", errors=errors
+    )
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Answer every error, FastAPI's own included, with problem+json."""
+
+    @app.exception_handler(Problem)
+    async def _problem(request: Request, exc: Problem):
+        return problem_response(exc, request.url.path)
+
+    @app.exception_handler(SceneError)
+    async def _scene(request: Request, exc: SceneError):
+        return problem_response(scene_problem(exc), request.url.path)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        return problem_response(_request_validation_problem(exc), request.url.path)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException):
+        detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        if exc.status_code == 404 and detail == "Not Found":
+            detail = f"no such resource: {request.url.path}"
+        problem = Problem(exc.status_code, detail, headers=getattr(exc, "headers", None))
+        return problem_response(problem, request.url.path)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception):
+        problem = Problem(500, f"internal error: {type(exc).__name__}")
+        return problem_response(problem, request.url.path)

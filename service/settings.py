@@ -1,0 +1,130 @@
+"""The service's settings: one class, read from ``BRASS_*`` environment variables.
+
+Command-line flags (``brass serve --port ...``) override the environment: they are
+passed to :class:`Settings` as keyword arguments, which pydantic-settings ranks above
+environment variables.  The API process reads its settings once (``create_app``
+receives them); worker processes started by ``brass serve`` get the resolved values
+through their environment.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from functools import cached_property
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from kernels.scene import SceneLimits
+
+__all__ = ["Settings", "is_loopback"]
+
+MiB = 1 << 20
+
+
+class Settings(BaseSettings):
+    """Everything ``brass serve``, ``brass worker`` and the client commands can be told."""
+
+    model_config = SettingsConfigDict(env_prefix="BRASS_", extra="ignore", frozen=True)
+
+    # --- where things live
+    data_dir: Path = Field(Path("./brass-data"), description="images and the SQLite job store")
+    database_url: str | None = Field(
+        None, description="SQLAlchemy URL of the job store; default sqlite:///DATA_DIR/brass.db"
+    )
+
+    # --- the HTTP API
+    host: str = Field("127.0.0.1", description="address `brass serve` binds to")
+    port: Annotated[int, Field(ge=0, le=65535)] = 8000
+    token: SecretStr | None = Field(
+        None, description="bearer token every /v1 call must carry; none: no auth, loopback only"
+    )
+    insecure_bind: bool = Field(False, description="allow a non-loopback --host without a token")
+
+    # --- workers and the queue
+    workers: Annotated[int, Field(ge=0, le=64)] = Field(
+        1, description="render worker processes `brass serve` starts beside the API"
+    )
+    lease_seconds: Annotated[float, Field(gt=0)] = Field(
+        30.0, description="a running job's lease; a worker that stops renewing it loses the job"
+    )
+    max_attempts: Annotated[int, Field(ge=1)] = Field(
+        3, description="times a job is started before it is failed"
+    )
+    device: str | None = Field(
+        None, description="OpenCL device name substring; default: the best CPU device"
+    )
+    shutdown_grace_seconds: Annotated[float, Field(ge=0)] = Field(
+        20.0,
+        description="on SIGTERM, how long a worker may go on with its job before it hands it back",
+    )
+
+    # --- images
+    image_ttl_seconds: Annotated[float, Field(gt=0)] = Field(
+        7 * 24 * 3600.0, description="a finished job's images are deleted this long after it ends"
+    )
+    expiry_interval_seconds: Annotated[float, Field(gt=0)] = Field(
+        60.0, description="how often the API process looks for expired images"
+    )
+
+    # --- limits
+    max_body_bytes: Annotated[int, Field(ge=1)] = Field(
+        16 * MiB, description="largest scene document accepted (413 beyond)"
+    )
+    max_pixel_samples: Annotated[int, Field(ge=1)] = Field(
+        1 << 27, description="width × height × samples_per_pixel (422 beyond)"
+    )
+    max_primitives: Annotated[int, Field(ge=1)] = Field(
+        100_000, description="spheres + planes + triangles + mesh faces (422 beyond)"
+    )
+    max_lights: Annotated[int, Field(ge=0)] = 64
+    max_materials: Annotated[int, Field(ge=0)] = 1024
+    max_queue: Annotated[int, Field(ge=1)] = Field(
+        1000, description="queued jobs beyond which a submission is refused (429)"
+    )
+    retry_after_seconds: Annotated[int, Field(ge=1)] = Field(
+        30, description="the Retry-After of a 429"
+    )
+
+    # --- the client commands (brass submit / brass jobs)
+    server: str = Field("http://127.0.0.1:8000", description="API base URL the client talks to")
+
+    @cached_property
+    def database(self) -> str:
+        """The job store's URL: ``database_url`` or a SQLite file in the data directory."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'brass.db').resolve()}"
+
+    @cached_property
+    def scene_limits(self) -> SceneLimits:
+        return SceneLimits(
+            max_pixel_samples=self.max_pixel_samples,
+            max_primitives=self.max_primitives,
+            max_lights=self.max_lights,
+            max_materials=self.max_materials,
+        )
+
+    @property
+    def token_value(self) -> str | None:
+        return self.token.get_secret_value() if self.token else None
+
+    def check_bind(self) -> None:
+        """Refuse to listen beyond loopback without a token (unless told to)."""
+        if self.token_value or self.insecure_bind or is_loopback(self.host):
+            return
+        raise ValueError(
+            f"refusing to bind to {self.host!r} without an API token: set BRASS_TOKEN "
+            "(or --token), bind to 127.0.0.1, or pass --insecure-bind"
+        )
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

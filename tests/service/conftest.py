@@ -1,0 +1,278 @@
+"""Fixtures for the service tests.
+
+* ``api``: an in-process app (FastAPI's TestClient) on a SQLite file in tmp_path, no
+  workers: for the pure API parts (validation, problem+json, auth, limits).
+* ``start_server``: real ``brass serve`` subprocesses (uvicorn on 127.0.0.1, a free
+  port, real worker processes) over a data directory in tmp_path.
+* ``server`` / ``http``: one such server with one worker, shared by a test module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+EXAMPLES = REPO / "examples"
+JSON = {"Content-Type": "application/json"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def example(name: str, width: int = 96, height: int = 72, **render) -> dict:
+    """An example scene, shrunk (≤ 96×72, keeping the aspect ratio) for speed."""
+    doc = json.loads((EXAMPLES / name).read_text())
+    cam = doc["camera"]
+    scale = min(width / cam["width"], height / cam["height"])
+    cam["width"], cam["height"] = (
+        max(1, round(cam["width"] * scale)),
+        max(1, round(cam["height"] * scale)),
+    )
+    doc.setdefault("render", {}).update(render)
+    return doc
+
+
+def heavy_scene(width: int = 160, height: int = 120, spp: int = 256) -> dict:
+    """A scene that takes a few seconds to render here (for cancel and kill tests)."""
+    objects = [
+        {
+            "type": "sphere",
+            "center": [(i % 8) - 3.5, (i // 8) * 0.8 - 1.5, -(i % 5)],
+            "radius": 0.35,
+            "material": "chrome",
+        }
+        for i in range(40)
+    ]
+    objects.append(
+        {"type": "plane", "point": [0, -2, 0], "normal": [0, 1, 0], "material": "pewter"}
+    )
+    return {
+        "version": 1,
+        "camera": {"position": [0, 0, 6], "look_at": [0, 0, 0], "width": width, "height": height},
+        "lights": [
+            {"type": "point", "position": [-5, 5, 5]},
+            {"type": "point", "position": [5, 5, 5]},
+        ],
+        "objects": objects,
+        "render": {"samples_per_pixel": spp, "max_depth": 4, "shadows": True},
+    }
+
+
+@dataclass
+class Server:
+    """A running ``brass serve`` subprocess."""
+
+    proc: subprocess.Popen
+    port: int
+    data_dir: Path
+    log: Path
+    token: str | None = None
+    clients: list[httpx.Client] = field(default_factory=list)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def client(self, **kw) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        c = httpx.Client(base_url=self.url, headers=headers, timeout=30.0, **kw)
+        self.clients.append(c)
+        return c
+
+    def worker_pids(self) -> list[int]:
+        path = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
+        with contextlib.suppress(OSError):
+            return [int(p) for p in path.read_text().split()]
+        return []
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def stop(self, timeout: float = 60.0) -> int:
+        """SIGTERM and wait: the exit status."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(
+                f"brass serve did not stop in {timeout} s:\n{self.output()[-3000:]}"
+            ) from None
+
+    def kill(self) -> None:
+        """SIGKILL the server and its workers at once (a crash: nobody cleans up)."""
+        victims = [*self.worker_pids(), self.proc.pid]
+        for pid in victims:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        for pid in victims[:-1]:  # not our children: wait until they are gone
+            deadline = time.monotonic() + 10
+            while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
+                with contextlib.suppress(ChildProcessError):
+                    os.waitpid(pid, os.WNOHANG)
+                time.sleep(0.05)
+
+    def close_clients(self) -> None:
+        for c in self.clients:
+            c.close()
+
+
+def _test_env(extra: dict[str, str] | None) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+    env.update(
+        {
+            "BRASS_LEASE_SECONDS": "3",
+            "BRASS_SHUTDOWN_GRACE_SECONDS": "30",
+            "PYTHONUNBUFFERED": "1",
+        }
+    )
+    env.update(extra or {})
+    return env
+
+
+def launch(
+    data_dir: Path,
+    *,
+    workers: int = 1,
+    env: dict[str, str] | None = None,
+    args: tuple[str, ...] = (),
+    port: int | None = None,
+    token: str | None = None,
+    ready_timeout: float = 60.0,
+) -> Server:
+    """Start ``brass serve`` and wait until /healthz answers."""
+    port = port or free_port()
+    data_dir.mkdir(parents=True, exist_ok=True)
+    log = data_dir.parent / f"{data_dir.name}-serve-{port}.log"
+    env = _test_env(env)
+    if token:
+        env["BRASS_TOKEN"] = token
+    cmd = [
+        sys.executable,
+        "-m",
+        "service",
+        "serve",
+        "--port",
+        str(port),
+        "--data-dir",
+        str(data_dir),
+    ]
+    cmd += ["--workers", str(workers), *args]
+    with open(log, "ab") as out:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
+    server = Server(proc, port, data_dir, log, token)
+    deadline = time.monotonic() + ready_timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(
+                f"brass serve exited with {proc.returncode}:\n{server.output()[-3000:]}"
+            )
+        with contextlib.suppress(httpx.HTTPError):
+            if httpx.get(f"{server.url}/healthz", timeout=5).status_code == 200:
+                return server
+        time.sleep(0.1)
+    server.kill()
+    raise AssertionError(
+        f"brass serve did not answer in {ready_timeout} s:\n{server.output()[-3000:]}"
+    )
+
+
+@pytest.fixture
+def start_server(tmp_path) -> Iterator[Callable[..., Server]]:
+    """``start_server(data_dir=None, **launch kwargs)``; every server is stopped afterwards."""
+    servers: list[Server] = []
+
+    def start(data_dir: Path | None = None, **kw) -> Server:
+        server = launch(data_dir or tmp_path / "data", **kw)
+        servers.append(server)
+        return server
+
+    yield start
+    for s in servers:
+        s.close_clients()
+        if s.proc.poll() is None:
+            with contextlib.suppress(AssertionError):
+                s.stop(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory) -> Iterator[Server]:
+    s = launch(tmp_path_factory.mktemp("shared") / "data", workers=1)
+    yield s
+    s.close_clients()
+    s.stop()
+
+
+@pytest.fixture
+def http(server) -> httpx.Client:
+    return server.client()
+
+
+def wait_job(
+    client: httpx.Client,
+    job_id: str,
+    *,
+    until=("succeeded", "failed", "cancelled"),
+    timeout: float = 60.0,
+) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in until:
+            return job
+        if time.monotonic() > deadline:
+            raise AssertionError(f"job {job_id} still {job['status']} after {timeout} s: {job}")
+        time.sleep(0.05)
+
+
+# --- the in-process app
+
+
+@pytest.fixture
+def make_api(tmp_path, monkeypatch) -> Iterator[Callable[..., object]]:
+    """``make_api(**settings)`` -> a TestClient over a fresh app (no workers)."""
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    for name in list(os.environ):
+        if name.startswith("BRASS_"):
+            monkeypatch.delenv(name)
+    clients = []
+
+    def make(**settings):
+        data = tmp_path / f"api{len(clients)}"
+        app = create_app(Settings(data_dir=data, **settings))
+        client = TestClient(app)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield make
+    for c in clients:
+        c.__exit__(None, None, None)
+        c.app.state.store.close()
+
+
+@pytest.fixture
+def api(make_api):
+    return make_api()
