@@ -42,6 +42,8 @@ from pathlib import Path
 import sqlalchemy as sa
 from alembic import command
 from alembic.config import Config
+from alembic.migration import MigrationContext
+from alembic.script import ScriptDirectory
 from sqlalchemy.engine import Connection
 from sqlalchemy.exc import IntegrityError
 
@@ -128,17 +130,22 @@ class JobStore:
 
     # -- lifecycle -------------------------------------------------------------
 
-    def migrate(self, revision: str = "head") -> None:
-        """``alembic upgrade <revision>``, serialised across processes."""
-        self.run_alembic(command.upgrade, revision)
+    def migrate(self) -> None:
+        """``alembic upgrade head``, serialised across processes; nothing (not even
+        Alembic's logging) when the database is at head already."""
+        self.run_alembic(command.upgrade, "head", skip_at_head=True)
 
-    def run_alembic(self, cmd: Callable[..., object], *args) -> None:
+    def run_alembic(self, cmd: Callable[..., object], *args, skip_at_head: bool = False) -> None:
         """Run an Alembic ``command`` (upgrade, downgrade, ...) on this database, in
         one write transaction holding the backend's migration lock."""
         cfg = Config()
         cfg.set_main_option("script_location", str(MIGRATIONS))
         with self.backend.write(self.engine) as conn:
             self.backend.migration_lock(conn)
+            if skip_at_head:
+                head = ScriptDirectory.from_config(cfg).get_current_head()
+                if MigrationContext.configure(conn).get_current_revision() == head:
+                    return
             cfg.attributes["connection"] = conn
             cmd(cfg, *args)
 

@@ -47,3 +47,23 @@ def store(store_url, clock):
     s = JobStore(store_url, clock=clock)
     yield s
     s.close()
+
+
+@pytest.fixture
+def data_dir(tmp_path):
+    return tmp_path / "data"
+
+
+@pytest.fixture
+def images(data_dir):
+    from jobs.images import ImageStore
+
+    return ImageStore(data_dir)
+
+
+@pytest.fixture(scope="session")
+def renderer():
+    """One OpenCL context (PoCL) for every in-process worker test."""
+    from kernels.render import Renderer
+
+    return Renderer()

@@ -35,7 +35,7 @@ def test_downgrade_and_upgrade_again(store_url):
     s = JobStore(store_url)
     s.run_alembic(command.downgrade, "base")
     assert "jobs" not in sa.inspect(s.engine).get_table_names()
-    s.migrate("head")
+    s.migrate()
     assert {"jobs", "job_claims"} <= set(sa.inspect(s.engine).get_table_names())
     s.close()
 

@@ -1,0 +1,328 @@
+"""Render workers: claim a job, render it in tiles on OpenCL, store the image.
+
+A worker is one process with one OpenCL context (:class:`kernels.render.Renderer`).
+It holds a lease on the job it renders and extends it from the renderer's per-tile
+callback; every tile it also checks (a cheap read) that it still owns the job, so a
+cancel or a lost lease stops the render within one tile. Every write carries the
+claim's attempt number (see :mod:`jobs.store`).
+
+Shutdown (SIGTERM or SIGINT, or the ``stop`` event): no new job is claimed; the
+running one may finish within ``shutdown_grace`` seconds, else it is stopped at the
+next tile and released back to the queue (no attempt burnt). A second signal
+releases at the next tile at once. Either way the job is finished or handed back,
+never lost; a worker killed outright loses only its lease, and the job is taken up
+again when the lease runs out.
+
+A render that fails (scene refused, kernel build error, device error, out of
+memory, the image cannot be written) fails its job with the reason; the worker opens
+a fresh OpenCL context and goes on with the next job.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+
+from sqlalchemy.exc import SQLAlchemyError
+
+from jobs.images import ImageStore, parse_image_key
+from jobs.models import Claim, JobNotFound
+from jobs.store import JobStore
+from kernels.render import RenderCancelled, Renderer, RenderError
+from kernels.scene import SceneError, SceneLimits, parse_scene
+
+__all__ = ["Worker", "run_worker_process", "sweep_images"]
+
+log = logging.getLogger("brass.worker")
+
+
+def _default_worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+
+
+class Worker:
+    def __init__(
+        self,
+        store: JobStore,
+        images: ImageStore,
+        *,
+        worker_id: str | None = None,
+        device: str | None = None,
+        lease_seconds: float = 30,
+        poll_seconds: float = 0.5,
+        tile_rows: int | None = None,
+        limits: SceneLimits | None = None,
+        heartbeat_seconds: float | None = None,
+        shutdown_grace: float = 10.0,
+        image_ttl_seconds: float | None = None,
+        sweep_seconds: float = 60.0,
+        renderer: Renderer | None = None,
+    ):
+        """``heartbeat_seconds``: at most one lease-extending write per this many
+        seconds (default ``min(0.25, lease_seconds / 4)``); between them each tile
+        makes a cheap ownership read. ``lease_seconds`` must cover the kernel build
+        plus one tile. ``image_ttl_seconds``: when set, the idle worker expires
+        finished images that old (and deletes orphans) every ``sweep_seconds``.
+        ``renderer``: use this one instead of opening ``device``."""
+        if lease_seconds <= 0:
+            raise ValueError("lease_seconds must be > 0")
+        self.store = store
+        self.images = images
+        self.worker_id = worker_id or _default_worker_id()
+        self.device = device
+        self.lease_seconds = float(lease_seconds)
+        self.poll_seconds = float(poll_seconds)
+        self.tile_rows = tile_rows
+        self.limits = limits
+        self.heartbeat_seconds = (
+            min(0.25, self.lease_seconds / 4) if heartbeat_seconds is None else heartbeat_seconds
+        )
+        self.shutdown_grace = float(shutdown_grace)
+        self.image_ttl_seconds = image_ttl_seconds
+        self.sweep_seconds = sweep_seconds
+        self._renderer = renderer
+        self._own_renderer = renderer is None
+        self._stop = threading.Event()
+        self._stop_seen: float | None = None  # monotonic time the stop was first seen
+        self._next_sweep = 0.0
+
+    # -- the renderer ------------------------------------------------------------
+
+    @property
+    def renderer(self) -> Renderer:
+        """The worker's OpenCL context, opened on first use (RenderError if no device)."""
+        if self._renderer is None:
+            self._renderer = Renderer(self.device)
+            log.info("worker %s: OpenCL device %s", self.worker_id, self._renderer.device_name)
+        return self._renderer
+
+    def _reset_renderer(self) -> None:
+        """After a failed render: open a fresh context for the next job."""
+        if self._own_renderer:
+            self._renderer = None
+
+    # -- stopping ----------------------------------------------------------------
+
+    def request_stop(self, *, immediate: bool = False) -> None:
+        """Stop claiming; the running job finishes within ``shutdown_grace`` (or, with
+        ``immediate``, at the next tile) or is released."""
+        if immediate:
+            self._stop_seen = -math.inf
+        self._stop.set()
+
+    def _interrupt_now(self) -> bool:
+        if not self._stop.is_set():
+            return False
+        now = time.monotonic()
+        if self._stop_seen is None:
+            self._stop_seen = now
+        return now - self._stop_seen >= self.shutdown_grace
+
+    # -- one job -------------------------------------------------------------------
+
+    def run_once(self) -> bool:
+        """Claim and process one job; False if the queue was empty."""
+        renderer = self.renderer  # open the device before taking a job
+        claim = self.store.claim(self.worker_id, self.lease_seconds)
+        if claim is None:
+            return False
+        self._process(claim, renderer)
+        return True
+
+    def _process(self, claim: Claim, renderer: Renderer) -> None:
+        job, attempt = claim.job, claim.attempt
+        log.info("worker %s: job %s attempt %d", self.worker_id, job.id, attempt)
+        try:
+            scene = parse_scene(job.scene, self.limits)
+        except SceneError as exc:
+            self._fail(claim, f"invalid scene: {exc}")
+            return
+
+        state = {"progress": 0.0, "last_write": time.monotonic(), "why": None}
+
+        def progress(fraction: float) -> None:
+            state["progress"] = fraction
+
+        def cancelled() -> bool:
+            if self._interrupt_now():
+                state["why"] = "stop"
+                return True
+            now = time.monotonic()
+            try:
+                if now - state["last_write"] >= self.heartbeat_seconds:
+                    owned = self.store.heartbeat(
+                        job.id,
+                        attempt,
+                        progress=state["progress"],
+                        lease_seconds=self.lease_seconds,
+                    )
+                    state["last_write"] = now
+                else:
+                    owned = self.store.owns(job.id, attempt)
+            except SQLAlchemyError as exc:
+                # The store is unreachable for now: keep rendering; the lease
+                # decides, and the final write is fenced anyway.
+                log.warning("worker %s: heartbeat for %s failed: %s", self.worker_id, job.id, exc)
+                return False
+            if not owned:
+                state["why"] = "lost"
+            return not owned
+
+        try:
+            result = renderer.render(
+                scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows
+            )
+        except RenderCancelled:
+            if state["why"] == "stop":
+                if self.store.release(job.id, attempt):
+                    log.info("worker %s: job %s handed back to the queue", self.worker_id, job.id)
+            else:
+                log.info("worker %s: job %s cancelled or taken up again", self.worker_id, job.id)
+            return
+        except RenderError as exc:
+            self._reset_renderer()
+            self._fail(claim, str(exc))
+            return
+        except Exception as exc:  # any render failure fails the job only
+            log.exception("worker %s: job %s: render failed", self.worker_id, job.id)
+            self._reset_renderer()
+            self._fail(claim, f"render failed: {type(exc).__name__}: {exc}")
+            return
+
+        metadata = {
+            "Software": "brass",
+            "brass:job_id": job.id,
+            "brass:attempt": attempt,
+            "brass:request_sha256": job.body_sha256,
+            "brass:device": str(result.stats.get("device", "")),
+            "brass:kernel": str(result.stats.get("kernel", "")),
+        }
+        try:
+            key = self.images.put(job.id, attempt, result.image, metadata)
+        except Exception as exc:  # disk full, OIIO error: fail the job
+            log.exception("worker %s: job %s: cannot store the image", self.worker_id, job.id)
+            self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
+            return
+        if self.store.complete(job.id, attempt, stats=result.stats, image_key=key):
+            log.info(
+                "worker %s: job %s succeeded in %.3f s",
+                self.worker_id,
+                job.id,
+                result.stats.get("render_seconds", 0.0),
+            )
+        else:
+            self.images.delete(key)  # the job was cancelled or taken up meanwhile
+            log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+
+    def _fail(self, claim: Claim, error: str) -> None:
+        log.warning("worker %s: job %s failed: %s", self.worker_id, claim.job.id, error)
+        self.store.fail(claim.job.id, claim.attempt, error=error)
+
+    # -- the loop ------------------------------------------------------------------
+
+    def run_forever(self, stop: threading.Event | None = None) -> None:
+        """Process jobs until ``stop`` is set or SIGTERM/SIGINT arrives (handlers are
+        installed only when called in the main thread). Opens the device first: a
+        worker without one raises RenderError before it takes any job."""
+        if stop is not None:
+            self._stop = stop
+        restore = self._install_signal_handlers()
+        try:
+            self.renderer  # noqa: B018 - fail fast without a device
+            log.info("worker %s: ready", self.worker_id)
+            while not self._stop.is_set():
+                try:
+                    worked = self.run_once()
+                except SQLAlchemyError:
+                    log.exception("worker %s: job store error", self.worker_id)
+                    worked = False
+                if not worked:
+                    self._maybe_sweep()
+                    self._stop.wait(self.poll_seconds)
+        finally:
+            restore()
+            log.info("worker %s: stopped", self.worker_id)
+
+    def _install_signal_handlers(self):
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+
+        def handler(signum, _frame):
+            again = self._stop.is_set()
+            log.info(
+                "worker %s: %s%s", self.worker_id, signal.Signals(signum).name,
+                ": releasing the running job" if again else ": finishing up",
+            )  # fmt: skip
+            self.request_stop(immediate=again)
+
+        previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+
+        def restore():
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+        return restore
+
+    def _maybe_sweep(self) -> None:
+        if self.image_ttl_seconds is None or time.monotonic() < self._next_sweep:
+            return
+        self._next_sweep = time.monotonic() + self.sweep_seconds
+        try:
+            sweep_images(self.store, self.images, self.image_ttl_seconds)
+        except Exception:  # housekeeping must not stop the worker
+            log.exception("worker %s: image sweep failed", self.worker_id)
+
+
+def sweep_images(
+    store: JobStore, images: ImageStore, older_than_seconds: float, *, orphan_grace: float = 3600
+) -> int:
+    """Expire finished images older than ``older_than_seconds`` and delete their
+    files; also delete files no job points at (an attempt that wrote its image and
+    then lost its lease) once they are ``orphan_grace`` seconds old. Returns how
+    many image directories were deleted."""
+    deleted = 0
+    for key in store.expire_images(older_than_seconds):
+        images.delete(key)
+        deleted += 1
+    cutoff = time.time() - orphan_grace
+    for key in list(images.keys()):
+        job_id, _ = parse_image_key(key)
+        try:
+            job = store.get(job_id)
+        except JobNotFound:
+            job = None
+        if job is not None and job.image_key == key and not job.expired:
+            continue  # the job's image
+        # The grace covers a worker between writing its image and completing.
+        try:
+            if images.path(key).parent.stat().st_mtime > cutoff:
+                continue
+        except FileNotFoundError:
+            continue
+        images.delete(key)
+        deleted += 1
+    return deleted
+
+
+def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
+    """The body of a worker process (``brass worker``; ``brass serve --workers N``
+    starts it with multiprocessing's spawn). ``kw`` go to :class:`Worker`, except
+    ``stop`` (an event, e.g. ``multiprocessing.Event``) which goes to
+    :meth:`Worker.run_forever`."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(
+            level=os.environ.get("BRASS_LOG_LEVEL", "INFO"),
+            format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
+        )
+    stop = kw.pop("stop", None)
+    store = JobStore(database_url)
+    try:
+        Worker(store, ImageStore(data_dir), **kw).run_forever(stop)
+    finally:
+        store.close()

@@ -1,0 +1,216 @@
+"""The worker in this process, on the real OpenCL kernel (PoCL), small images."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from jobs.models import JobStatus
+from jobs.store import JobStore
+from jobs.worker import Worker, sweep_images
+from kernels.image import read_image
+from kernels.render import RenderError
+from tests.jobs.helpers import TileCounter, heavy_scene, submit, tiny_scene, wait_for
+
+
+@pytest.fixture
+def live_store(store_url):
+    """A store on the real clock (leases and heartbeats in real time)."""
+    s = JobStore(store_url)
+    yield s
+    s.close()
+
+
+def make_worker(store, images, renderer, **kw) -> Worker:
+    kw.setdefault("poll_seconds", 0.05)
+    kw.setdefault("worker_id", "w-test")
+    return Worker(store, images, renderer=renderer, **kw)
+
+
+def test_run_once_renders_and_stores_the_image(live_store, images, renderer):
+    job = submit(live_store, tiny_scene(64, 48), output_format="jpg")
+    worker = make_worker(live_store, images, renderer, tile_rows=8)
+    assert worker.run_once()
+    done = live_store.get(job.id)
+    assert done.status is JobStatus.SUCCEEDED, done.error
+    assert done.progress == 1.0 and done.attempts == 1 and done.worker_id == "w-test"
+    assert done.image_key == f"{job.id}-1"
+    assert done.stats["device"] == renderer.device_name
+    assert done.stats["rays"] == 64 * 48 and done.stats["render_seconds"] > 0
+    pixels, meta = read_image(images.path(done.image_key))
+    assert pixels.shape == (48, 64, 3) and pixels.dtype == np.float32
+    assert pixels.max() > 0.1  # the sphere is lit
+    assert meta["brass:job_id"] == job.id and meta["brass:attempt"] == 1
+    assert images.get_bytes(done.image_key, done.output_format)[:3] == b"\xff\xd8\xff"
+    assert not worker.run_once()  # the queue is empty
+
+
+def test_cancelled_queued_job_never_runs(live_store, images, renderer):
+    cancelled = submit(live_store)
+    live_store.cancel(cancelled.id)
+    other = submit(live_store)
+    worker = make_worker(live_store, images, renderer)
+    assert worker.run_once() and not worker.run_once()
+    assert live_store.get(cancelled.id).status is JobStatus.CANCELLED
+    assert live_store.claims(cancelled.id) == []
+    assert live_store.get(cancelled.id).started_at is None
+    assert live_store.get(other.id).status is JobStatus.SUCCEEDED
+
+
+def test_cancel_running_job_stops_within_a_tile(live_store, images, renderer):
+    job = submit(live_store, heavy_scene())
+    counter = TileCounter(renderer)
+    worker = make_worker(live_store, images, counter, tile_rows=8)
+    thread = threading.Thread(target=worker.run_once)
+    thread.start()
+    try:
+        wait_for(lambda: len(counter.tiles) >= 3)
+        live_store.cancel(job.id)
+        at_cancel = len(counter.tiles)
+    finally:
+        thread.join(60)
+    assert not thread.is_alive()
+    assert len(counter.tiles) - at_cancel <= 1  # at most the tile in flight
+    assert len(counter.tiles) < 480 // 8
+    final = live_store.get(job.id)
+    assert final.status is JobStatus.CANCELLED and final.image_key is None
+    assert list(images.keys()) == []
+    assert [c.outcome for c in live_store.claims(job.id)] == ["cancelled"]
+
+
+def test_progress_is_reported_while_rendering(live_store, images, renderer):
+    job = submit(live_store, heavy_scene())
+    counter = TileCounter(renderer)
+    worker = make_worker(live_store, images, counter, tile_rows=8, heartbeat_seconds=0.05)
+    thread = threading.Thread(target=worker.run_once)
+    thread.start()
+    try:
+        seen = wait_for(lambda: 0 < live_store.get(job.id).progress < 1 and live_store.get(job.id))
+        assert seen.status is JobStatus.RUNNING
+    finally:
+        thread.join(60)
+    assert live_store.get(job.id).status is JobStatus.SUCCEEDED
+
+
+@pytest.mark.parametrize(
+    "error, reason",
+    [
+        (RenderError("kernel build failed: clBuildProgram -11"), "kernel build failed"),
+        (
+            RenderError("out of device memory: MEM_OBJECT_ALLOCATION_FAILURE"),
+            "out of device memory",
+        ),
+        (MemoryError("host"), "render failed: MemoryError: host"),
+    ],
+)
+def test_a_failing_render_fails_its_job_and_the_worker_lives_on(
+    live_store, images, renderer, error, reason
+):
+    bad, good = submit(live_store), submit(live_store)
+    worker = make_worker(live_store, images, TileCounter(renderer, fail_with=[error]))
+    assert worker.run_once() and worker.run_once()
+    failed = live_store.get(bad.id)
+    assert failed.status is JobStatus.FAILED and reason in failed.error
+    assert failed.image_key is None
+    assert live_store.get(good.id).status is JobStatus.SUCCEEDED
+
+
+def test_a_scene_the_worker_refuses_fails_the_job(live_store, images, renderer):
+    scene = tiny_scene()
+    scene["camera"]["width"] = 0
+    job = submit(live_store, scene)
+    assert make_worker(live_store, images, renderer).run_once()
+    failed = live_store.get(job.id)
+    assert failed.status is JobStatus.FAILED
+    assert failed.error.startswith("invalid scene:") and "camera.width" in failed.error
+
+
+def test_a_job_taken_up_meanwhile_keeps_the_other_attempts_result(
+    live_store, images, renderer, monkeypatch
+):
+    """The render finishes after the lease was lost: complete is refused and the
+    stale attempt's image is deleted."""
+    job = submit(live_store, tiny_scene(32, 32))
+    worker = make_worker(live_store, images, renderer)
+    real_put = images.put
+
+    def put_then_lose_the_lease(job_id, attempt, image, metadata):
+        key = real_put(job_id, attempt, image, metadata)
+        live_store.cancel(job_id)  # stands for "another attempt took it"
+        return key
+
+    monkeypatch.setattr(images, "put", put_then_lose_the_lease)
+    assert worker.run_once()
+    assert live_store.get(job.id).status is JobStatus.CANCELLED
+    assert list(images.keys()) == []
+
+
+def test_stop_lets_the_running_job_finish_within_the_grace(live_store, images, renderer):
+    job = submit(live_store, heavy_scene(320, 240))
+    counter = TileCounter(renderer)
+    worker = make_worker(live_store, images, counter, tile_rows=8, shutdown_grace=60)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run_forever, args=(stop,))
+    thread.start()
+    wait_for(lambda: len(counter.tiles) >= 2)
+    submit(live_store)  # queued behind: must not be claimed after the stop
+    stop.set()
+    thread.join(60)
+    assert not thread.is_alive()
+    assert live_store.get(job.id).status is JobStatus.SUCCEEDED
+    assert live_store.queue_depth() == 1
+
+
+def test_stop_past_the_grace_releases_the_job(live_store, images, renderer):
+    job = submit(live_store, heavy_scene(), max_attempts=1)
+    counter = TileCounter(renderer)
+    worker = make_worker(live_store, images, counter, tile_rows=8, shutdown_grace=0)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run_forever, args=(stop,))
+    thread.start()
+    wait_for(lambda: len(counter.tiles) >= 2)
+    stop.set()
+    at_stop = len(counter.tiles)
+    thread.join(60)
+    assert not thread.is_alive()
+    assert len(counter.tiles) - at_stop <= 1
+    back = live_store.get(job.id)
+    assert back.status is JobStatus.QUEUED and back.attempts == 1 and back.worker_id is None
+    assert [c.outcome for c in live_store.claims(job.id)] == ["released"]
+    # Released, not burnt: with max_attempts=1 it still runs.
+    assert make_worker(live_store, images, renderer, worker_id="next").run_once()
+    assert live_store.get(job.id).status is JobStatus.SUCCEEDED
+
+
+def test_request_stop_immediate_releases_at_the_next_tile(live_store, images, renderer):
+    job = submit(live_store, heavy_scene())
+    counter = TileCounter(renderer)
+    worker = make_worker(live_store, images, counter, tile_rows=8, shutdown_grace=600)
+    thread = threading.Thread(target=worker.run_forever)
+    thread.start()
+    wait_for(lambda: len(counter.tiles) >= 2)
+    worker.request_stop()
+    time.sleep(0.1)
+    assert thread.is_alive()  # within the grace: still rendering
+    worker.request_stop(immediate=True)  # a second SIGTERM
+    thread.join(60)
+    assert live_store.get(job.id).status is JobStatus.QUEUED
+
+
+def test_sweep_expires_old_images_and_orphans(live_store, images, renderer):
+    kept, old = submit(live_store), submit(live_store)
+    worker = make_worker(live_store, images, renderer)
+    worker.run_once()
+    worker.run_once()
+    orphan = images.put(kept.id, 7, np.zeros((2, 2, 3), np.float32), {})  # a lost attempt
+    time.sleep(0.05)
+    assert sweep_images(live_store, images, 3600, orphan_grace=3600) == 0
+    assert sweep_images(live_store, images, 3600, orphan_grace=0) == 1
+    assert not images.exists(orphan)
+    assert sweep_images(live_store, images, 0) == 2
+    for job in (kept, old):
+        j = live_store.get(job.id)
+        assert j.expired and not images.exists(j.image_key)
