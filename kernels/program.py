@@ -44,12 +44,17 @@ class Features:
     many_lights: bool = True
     fp64: bool = False
     robust: bool = True
+    packet: bool = True  # trace.cl (packets, BVH); False: render.cl (one pixel, brute force)
 
     def __post_init__(self):
         if self.max_depth is not None and not 0 <= self.max_depth <= 16:
             raise ValueError(f"max_depth must be in 0..16, got {self.max_depth!r}")
         if self.spp_k is not None and not 1 <= self.spp_k <= 16:
             raise ValueError(f"spp_k must be in 1..16, got {self.spp_k!r}")
+
+    @property
+    def source(self) -> str:
+        return "trace.cl" if self.packet else "render.cl"
 
     @property
     def specialised(self) -> bool:
@@ -66,6 +71,7 @@ class Features:
             "MAX_DEPTH": self.max_depth,
             "SPP_K": self.spp_k,
             "MANY_LIGHTS": self.many_lights,
+            "LANES": (8 if self.fp64 else 16) if self.packet else None,
         }
         # int() of a bool or a range-checked int: only digits reach the compiler
         return [f"-D{name}={int(value)}" for name, value in flags.items() if value is not None]
@@ -78,6 +84,7 @@ class Features:
             f"lights={n_lights} shadows={int(shadows)} depth={max_depth} spp={spp} "
             f"{'fp64' if self.fp64 else 'fp32'}"
             f"{'' if self.robust else ' naive'}{'' if self.specialised else ' generic'}"
+            f"{'' if self.packet else ' plain'}"
         )
 
 
@@ -92,8 +99,16 @@ def kernel_source(name: str = "render.cl") -> str:
     hash the source text, see a change to a header too.
     """
     base = resources.files("kernels").joinpath("cl")
-    text = base.joinpath(name).read_text()
-    return _INCLUDE.sub(lambda m: base.joinpath(m.group(1)).read_text(), text)
+    seen: set[str] = set()
+
+    def inline(match: re.Match) -> str:
+        header = match.group(1)
+        if header in seen:  # each header once; they carry include guards too
+            return ""
+        seen.add(header)
+        return _INCLUDE.sub(inline, base.joinpath(header).read_text())
+
+    return _INCLUDE.sub(inline, base.joinpath(name).read_text())
 
 
 _cache: WeakKeyDictionary[cl.Context, dict[tuple, cl.Program]] = WeakKeyDictionary()
@@ -120,7 +135,7 @@ def build_program(
             f"{ctx.devices[0].name} has none: use precision 'fp32'"
         )
     options = [*features.build_options(), "-cl-std=CL1.2", *extra_options]
-    program = cl.Program(ctx, kernel_source()).build(options=options)
+    program = cl.Program(ctx, kernel_source(features.source)).build(options=options)
     with _lock:
         programs[key] = program
     return program, True

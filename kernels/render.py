@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyopencl as cl
 
+from kernels.bvh import build_bvh, outward
 from kernels.device import select_device
 from kernels.program import Features, build_program
 from kernels.scene import DirectionalLight, Mesh, Plane, Scene, Sphere, Triangle
@@ -110,8 +111,9 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
             index = material_index(obj.material)
             for v0, v1, v2 in faces:
                 a = np.asarray(v0, dtype=np.float64)
-                tris += [[*(a - shift), 0.0], [*(np.subtract(v1, a)), 0.0],
-                         [*(np.subtract(v2, a)), 0.0]]  # fmt: skip
+                e1, e2 = np.subtract(v1, a), np.subtract(v2, a)
+                n = _unit(np.cross(e1, e2))
+                tris += [[*(a - shift), n[0]], [*e1, n[1]], [*e2, n[2]]]
                 tri_mat.append(index)
                 tri_ids.append(flat)
                 flat += 1
@@ -151,6 +153,59 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
     )  # fmt: skip
 
 
+@dataclass
+class DeviceScene:
+    """A packed scene in the kernel's precision, BVHs built, ready for buffers."""
+
+    arrays: dict  # name -> ndarray in kernel order
+    sphere_ids: np.ndarray  # document number of each sphere slot
+    plane_ids: np.ndarray
+    triangle_ids: np.ndarray
+    bvh_seconds: float
+
+
+def _bvh_for(lo: np.ndarray, hi: np.ndarray, real) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(order, boxes in ``real`` rounded outwards, links) of a BVH over the bounds."""
+    tree = build_bvh(lo, hi)
+    boxes = np.zeros((2 * len(tree.lo), 4), dtype=real)
+    if len(tree.lo):
+        blo, bhi = outward(tree.lo, tree.hi, real)
+        boxes[0::2, :3], boxes[1::2, :3] = blo, bhi
+    return tree.order, boxes, tree.link
+
+
+def device_scene(packed: Packed, real, *, packet: bool) -> DeviceScene:
+    """Convert ``packed`` to ``real`` and, for the packet kernel, build the BVHs.
+
+    Bounds are taken of the primitives as the kernel will see them (after
+    rounding to ``real``), so that a rounded sphere never pokes out of its box.
+    """
+    t = time.perf_counter()
+    spheres = packed.spheres.astype(real)
+    tris = packed.triangles.astype(real).reshape(-1, 3, 4)
+    s_ids, t_ids = packed.sphere_ids, packed.triangle_ids
+    s_mat, t_mat = packed.sphere_mat, packed.triangle_mat
+    arrays = {}
+    if packet:
+        c = spheres[:, :3].astype(np.float64)
+        r = spheres[:, 3:4].astype(np.float64)
+        order, boxes, link = _bvh_for(c - r, c + r, real)
+        spheres, s_ids, s_mat = spheres[order], s_ids[order], s_mat[order]
+        arrays["sphere_box"], arrays["sphere_link"] = boxes, link
+        v = tris[:, :, :3].astype(np.float64)
+        corners = np.stack([v[:, 0], v[:, 0] + v[:, 1], v[:, 0] + v[:, 2]], axis=1)
+        order, boxes, link = _bvh_for(corners.min(axis=1), corners.max(axis=1), real)
+        tris, t_ids, t_mat = tris[order], t_ids[order], t_mat[order]
+        arrays["triangle_box"], arrays["triangle_link"] = boxes, link
+    arrays.update(
+        spheres=spheres, sphere_mat=s_mat, planes=packed.planes.astype(real),
+        plane_mat=packed.plane_mat, triangles=tris.reshape(-1, 4), triangle_mat=t_mat,
+        materials=packed.materials.astype(real), lights=packed.lights.astype(real),
+        camera=packed.camera.astype(real),
+    )  # fmt: skip
+    return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t)
+
+
 def scene_features(scene: Scene, packed: Packed | None = None, *, robust: bool = True) -> Features:
     """The kernel variant ``scene`` needs: what it lacks is compiled out."""
     kinds = {type(o) for o in scene.objects}
@@ -179,48 +234,79 @@ class Renderer:
             raise RenderError(f"cannot open the OpenCL device: {exc}") from exc
         self.device_name = self.device.name
 
-    def primary_hits(self, scene: Scene, *, robust: bool = True) -> np.ndarray:
+    def _buffer(self, a: np.ndarray, dtype=None) -> cl.Buffer:
+        # OpenCL refuses zero-sized buffers: pass one dummy element instead
+        data = np.ascontiguousarray(a, dtype=dtype)
+        if data.size == 0:
+            data = np.zeros(8, dtype=data.dtype)
+        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        return cl.Buffer(self.context, flags, hostbuf=data)
+
+    def _geometry_args(self, dev: DeviceScene, packet: bool) -> list:
+        """The kernel's geometry arguments, in GEOMETRY_PARAMS order."""
+        a = dev.arrays
+        n = np.int32
+        args = [self._buffer(a["spheres"]), self._buffer(a["sphere_mat"], np.int32),
+                n(len(a["sphere_mat"]))]  # fmt: skip
+        if packet:
+            args += [self._buffer(a["sphere_box"]), self._buffer(a["sphere_link"], np.int32)]
+        args += [self._buffer(a["planes"]), self._buffer(a["plane_mat"], np.int32),
+                 n(len(a["plane_mat"])), self._buffer(a["triangles"]),
+                 self._buffer(a["triangle_mat"], np.int32), n(len(a["triangle_mat"]))]  # fmt: skip
+        if packet:
+            args += [self._buffer(a["triangle_box"]), self._buffer(a["triangle_link"], np.int32)]
+        return args
+
+    def _prepare(self, scene: Scene, robust: bool, features: Features | None, extra_options):
+        packed = pack_scene(scene, camera_relative=robust)
+        feats = features or scene_features(scene, packed, robust=robust)
+        try:
+            program, built = build_program(self.context, feats, extra_options=extra_options)
+        except cl.Error as exc:
+            raise RenderError(f"kernel build failed: {exc}") from exc
+        except RuntimeError as exc:
+            raise RenderError(str(exc)) from exc
+        real = np.float64 if feats.fp64 else np.float32
+        return feats, program, built, device_scene(packed, real, packet=feats.packet)
+
+    @staticmethod
+    def _blocks(feats: Features) -> tuple[int, int]:
+        """Pixels per work-item in x and y."""
+        if not feats.packet:
+            return 1, 1
+        return (4, 2) if feats.fp64 else (4, 4)
+
+    def primary_hits(self, scene: Scene, *, robust: bool = True,
+                     features: Features | None = None) -> np.ndarray:  # fmt: skip
         """int32 (height, width): the primitive hit through each pixel centre, or -1.
 
         Primitives are numbered as :func:`kernels.reference.primary_hits`
         numbers them: objects in document order, a mesh expanding to its
         non-degenerate faces.
         """
-        packed = pack_scene(scene, camera_relative=robust)
-        feats = scene_features(scene, packed, robust=robust)
-        program, _ = build_program(self.context, feats)
-        real = np.float64 if feats.fp64 else np.float32
+        feats, program, _, dev = self._prepare(scene, robust, features, ())
         cam = scene.camera
         ids = np.empty((cam.height, cam.width), dtype=np.int32)
         out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, ids.nbytes)
         kernel = cl.Kernel(program, "primary_hits")
+        bw, bh = self._blocks(feats)
         # NOTE: the kernel does not own its arguments: keep them alive until it ran
-        args = [
-            self._buffer(packed.spheres, real), np.int32(len(packed.spheres)),
-            self._buffer(packed.planes, real), np.int32(len(packed.plane_mat)),
-            self._buffer(packed.triangles, real), np.int32(len(packed.triangle_mat)),
-            self._buffer(packed.camera, real), np.int32(cam.width), np.int32(cam.height), out,
-        ]  # fmt: skip
+        args = self._geometry_args(dev, feats.packet)
+        args += [self._buffer(dev.arrays["camera"]), np.int32(cam.width), np.int32(cam.height),
+                 out]  # fmt: skip
         kernel.set_args(*args)
-        cl.enqueue_nd_range_kernel(self.queue, kernel, (cam.width, cam.height), None)
+        grid = (-(-cam.width // bw), -(-cam.height // bh))
+        cl.enqueue_nd_range_kernel(self.queue, kernel, grid, None)
         cl.enqueue_copy(self.queue, ids, out)
         del args
         # Map (kind, index within kind) to the document's flattened numbering
         kind, index = ids >> 28, ids & ((1 << 28) - 1)
-        table = {1: packed.sphere_ids, 2: packed.plane_ids, 3: packed.triangle_ids}
+        table = {1: dev.sphere_ids, 2: dev.plane_ids, 3: dev.triangle_ids}
         result = np.full(ids.shape, -1, dtype=np.int32)
         for k, flat in table.items():
             sel = (ids >= 0) & (kind == k)
             result[sel] = flat[index[sel]]
         return result
-
-    def _buffer(self, a: np.ndarray, dtype) -> cl.Buffer:
-        # OpenCL refuses zero-sized buffers: pass one dummy element instead
-        data = np.ascontiguousarray(a, dtype=dtype)
-        if data.size == 0:
-            data = np.zeros(4, dtype=dtype)
-        flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-        return cl.Buffer(self.context, flags, hostbuf=data)
 
     def render(
         self,
@@ -240,44 +326,34 @@ class Renderer:
         product's.
         """
         t_start = time.perf_counter()
-        packed = pack_scene(scene, camera_relative=robust)
-        feats = features or scene_features(scene, packed, robust=robust)
-        try:
-            program, built = build_program(self.context, feats, extra_options=extra_options)
-        except cl.Error as exc:
-            raise RenderError(f"kernel build failed: {exc}") from exc
-        except RuntimeError as exc:
-            raise RenderError(str(exc)) from exc
+        feats, program, built, dev = self._prepare(scene, robust, features, extra_options)
         t_built = time.perf_counter()
 
         cam = scene.camera
         width, height = cam.width, cam.height
-        real = np.float64 if feats.fp64 else np.float32
-        mf = cl.mem_flags
-        buf = self._buffer
-
+        bw, bh = self._blocks(feats)
         image = np.empty((height, width, 3), dtype=np.float32)
         try:
+            a = dev.arrays
             args = [
-                buf(packed.spheres, real), buf(packed.sphere_mat, np.int32),
-                np.int32(len(packed.spheres)),
-                buf(packed.planes, real), buf(packed.plane_mat, np.int32),
-                np.int32(len(packed.plane_mat)),
-                buf(packed.triangles, real), buf(packed.triangle_mat, np.int32),
-                np.int32(len(packed.triangle_mat)),
-                buf(packed.materials, real), buf(packed.lights, real),
-                np.int32(len(scene.lights)), buf(packed.camera, real),
-                np.int32(width), np.int32(height), np.int32(scene.render.max_depth),
-                np.int32(scene.render.grid), np.int32(scene.render.shadows),
+                *self._geometry_args(dev, feats.packet), self._buffer(a["materials"]),
+                self._buffer(a["lights"]), np.int32(len(scene.lights)),
+                self._buffer(a["camera"]), np.int32(width), np.int32(height),
+                np.int32(scene.render.max_depth), np.int32(scene.render.grid),
+                np.int32(scene.render.shadows),
             ]  # fmt: skip
-            out = cl.Buffer(self.context, mf.WRITE_ONLY, image.nbytes)
+            out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, image.nbytes)
             kernel = cl.Kernel(program, "render")
             kernel.set_args(*args, out)
 
-            rows = tile_rows or max(1, min(height, _TILE_PIXELS // width))
+            # Tiles are bands of whole block rows, launched through the global offset
+            rows = tile_rows or max(1, _TILE_PIXELS // width)
+            rows = max(bh, -(-rows // bh) * bh)
+            blocks_x = -(-width // bw)
             for row0 in range(0, height, rows):
                 n = min(rows, height - row0)
-                cl.enqueue_nd_range_kernel(self.queue, kernel, (width, n), None, (0, row0))
+                grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
+                cl.enqueue_nd_range_kernel(self.queue, kernel, grid, None, offset)
                 self.queue.finish()
                 done = (row0 + n) / height
                 if progress is not None:
@@ -293,18 +369,20 @@ class Renderer:
 
         rays = width * height * scene.render.samples_per_pixel
         seconds = t_end - t_start
+        n_spheres, n_planes = len(a["sphere_mat"]), len(a["plane_mat"])
         stats = {
             "render_seconds": seconds,
-            "build_seconds": t_built - t_start,
+            "build_seconds": t_built - t_start - dev.bvh_seconds,
+            "bvh_seconds": dev.bvh_seconds,
             "kernel_seconds": t_end - t_built,
             "program_built": built,
             "rays": rays,
             "mrays_per_s": rays / seconds / 1e6 if seconds > 0 else 0.0,
             "device": self.device_name,
             "kernel": feats.describe(
-                len(packed.spheres),
-                len(packed.plane_mat),
-                len(packed.triangle_mat),
+                n_spheres,
+                n_planes,
+                len(a["triangle_mat"]),
                 len(scene.lights),
                 scene.render.shadows and bool(scene.lights),
                 scene.render.max_depth,

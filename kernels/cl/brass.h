@@ -23,6 +23,7 @@ typedef double3 real3;
 typedef double4 real4;
 #define R(x) ((double)(x))
 #define T_FAR DBL_MAX
+#define REAL_MIN DBL_MIN
 #else
 typedef float real;
 typedef float3 real3;
@@ -31,6 +32,7 @@ typedef float4 real4;
 // NOTE: a finite sentinel, not INFINITY, so that the comparisons stay
 // defined under -cl-fast-relaxed-math (finite-math-only).
 #define T_FAR FLT_MAX
+#define REAL_MIN FLT_MIN
 #endif
 
 // Kinds of primitive, for the hit record.

@@ -228,13 +228,16 @@ kernel void render(global const real4 *spheres, global const int *sphere_mat, in
 
 /* Write the primitive hit by the ray through each pixel's centre, as
  * kind * 2^28 + index, or -1 for a miss (for the accuracy suite). */
-kernel void primary_hits(global const real4 *spheres, int n_spheres, global const real4 *planes,
-                         int n_planes, global const real4 *triangles, int n_triangles,
-                         global const real4 *camera, int width, int height, global int *ids) {
+kernel void primary_hits(global const real4 *spheres, global const int *sphere_mat, int n_spheres,
+                         global const real4 *planes, global const int *plane_mat, int n_planes,
+                         global const real4 *triangles, global const int *triangle_mat,
+                         int n_triangles, global const real4 *camera, int width, int height,
+                         global int *ids) {
     int x = get_global_id(0);
     int y = get_global_id(1);
     if (x >= width || y >= height) return;
-    Geometry g = {spheres, 0, n_spheres, planes, 0, n_planes, triangles, 0, n_triangles};
+    Geometry g = {spheres,   sphere_mat,   n_spheres, planes, plane_mat,
+                  n_planes, triangles, triangle_mat, n_triangles};
     real u = R(2) * (x + R(0.5)) / width - R(1);
     real w = R(1) - R(2) * (y + R(0.5)) / height;
     real3 d = normalize(camera[1].xyz + u * camera[2].xyz + w * camera[3].xyz);

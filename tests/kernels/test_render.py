@@ -52,7 +52,7 @@ def compare(renderer, doc: dict, case: str, accuracy_report, **kwargs):
     assert image.shape == ref.shape and image.dtype == np.float32
     err = np.abs(image.astype(np.float64) - ref).max(axis=2)
     beyond = float((err > 2 * LSB).mean())
-    nans = int(np.isnan(image).sum())
+    nans = int((~np.isfinite(image)).sum())  # NaN or Inf
     variant = scene.render.precision + ("" if kwargs.get("robust", True) else " naive")
     if "features" in kwargs:
         variant += " generic"
