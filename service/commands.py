@@ -56,24 +56,12 @@ def _settings(**overrides):
 # brass serve
 
 
-def worker_environment(settings) -> dict[str, str]:
-    """The environment of a worker process: ours plus the resolved settings that
-    ``brass worker`` has no flag for (the data directory and database go as flags)."""
-    env = dict(os.environ)
-    values = {
-        "BRASS_LEASE_SECONDS": repr(settings.lease_seconds),
-        "BRASS_MAX_ATTEMPTS": str(settings.max_attempts),
-    }
-    if settings.device:
-        values["BRASS_DEVICE"] = settings.device
-    env.update(values)
-    return env
-
-
 class WorkerPool:
     """N ``brass worker`` processes beside the API; restarts one that dies.
 
-    Each worker is told our pid and stops (handing its job back) if we disappear,
+    A worker reads the same BRASS_* environment as we do; the data directory and
+    the database, which may have come from our flags, are passed as flags. Each
+    worker is told our pid and stops (handing its job back) if we disappear,
     so a ``brass serve`` killed with SIGKILL leaves no orphan rendering on.
     """
 
@@ -106,9 +94,7 @@ class WorkerPool:
     def _spawn(self, i: int) -> None:
         # A session of its own: a Ctrl-C at the terminal reaches serve, which stops
         # the workers in order, not every worker at once.
-        proc = subprocess.Popen(
-            self._command(), env=worker_environment(self.settings), start_new_session=True
-        )
+        proc = subprocess.Popen(self._command(), start_new_session=True)
         self.procs[i] = proc
         log.info("started worker %d (pid %d)", i, proc.pid)
 
@@ -254,7 +240,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
         settings.data_dir,
         device=settings.device,
         lease_seconds=settings.lease_seconds,
+        poll_seconds=settings.poll_seconds,
         limits=settings.scene_limits,
+        tile_rows=settings.tile_rows,
         shutdown_grace=settings.shutdown_grace_seconds,
     )
     return EXIT_OK

@@ -53,8 +53,16 @@ class Settings(BaseSettings):
     max_attempts: Annotated[int, Field(ge=1)] = Field(
         3, description="times a job is started before it is failed"
     )
+    poll_seconds: Annotated[float, Field(gt=0)] = Field(
+        0.5, description="how often an idle worker looks for a queued job"
+    )
     device: str | None = Field(
         None, description="OpenCL device name substring; default: the best CPU device"
+    )
+    tile_rows: Annotated[int, Field(ge=1)] | None = Field(
+        None,
+        description="rows per tile (progress, cancel and shutdown act between tiles); "
+        "default: the renderer's (about 262144 pixels a tile)",
     )
     shutdown_grace_seconds: Annotated[float, Field(ge=0)] = Field(
         20.0,

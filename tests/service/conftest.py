@@ -48,16 +48,16 @@ def example(name: str, width: int = 96, height: int = 72, **render) -> dict:
     return doc
 
 
-def heavy_scene(width: int = 160, height: int = 120, spp: int = 256) -> dict:
-    """A scene that takes a few seconds to render here (for cancel and kill tests)."""
+def heavy_scene(width: int, height: int, spp: int = 256) -> dict:
+    """Many mirror spheres over a floor, shadows and deep reflections: a slow scene."""
     objects = [
         {
             "type": "sphere",
-            "center": [(i % 8) - 3.5, (i // 8) * 0.8 - 1.5, -(i % 5)],
-            "radius": 0.35,
+            "center": [(i % 10) - 4.5, (i // 10) * 0.7 - 1.5, -(i % 7) * 0.8],
+            "radius": 0.33,
             "material": "chrome",
         }
-        for i in range(40)
+        for i in range(60)
     ]
     objects.append(
         {"type": "plane", "point": [0, -2, 0], "normal": [0, 1, 0], "material": "pewter"}
@@ -69,9 +69,36 @@ def heavy_scene(width: int = 160, height: int = 120, spp: int = 256) -> dict:
             {"type": "point", "position": [-5, 5, 5]},
             {"type": "point", "position": [5, 5, 5]},
         ],
+        "materials": {
+            "chrome": {
+                "ambient": [0.1, 0.1, 0.1],
+                "diffuse": [0.3, 0.3, 0.3],
+                "specular": [0.8, 0.8, 0.8],
+                "shininess": 60,
+                "reflectivity": 0.8,
+            }
+        },
         "objects": objects,
-        "render": {"samples_per_pixel": spp, "max_depth": 4, "shadows": True},
+        "render": {"samples_per_pixel": spp, "max_depth": 8, "shadows": True},
     }
+
+
+HEAVY_SECONDS = 2.5
+
+
+@pytest.fixture(scope="session")
+def heavy_doc() -> dict:
+    """A scene that renders in about HEAVY_SECONDS here, for tests that need a job to be
+    running for a while (cancel, kill, progress). Sized once per session from a probe
+    render, since the kernel's speed changes from one version to the next."""
+    from kernels.render import render
+    from kernels.scene import parse_scene
+
+    probe = parse_scene(heavy_scene(64, 48))
+    render(probe)  # the build
+    seconds = max(render(probe).stats["kernel_seconds"], 1e-4)
+    scale = min(max((HEAVY_SECONDS / seconds) ** 0.5, 1.0), 12.0)
+    return heavy_scene(round(64 * scale), round(48 * scale))
 
 
 @dataclass
@@ -89,9 +116,9 @@ class Server:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def client(self, **kw) -> httpx.Client:
-        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
-        c = httpx.Client(base_url=self.url, headers=headers, timeout=30.0, **kw)
+    def client(self, *, authorized: bool = True) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token and authorized else {}
+        c = httpx.Client(base_url=self.url, headers=headers, timeout=30.0)
         self.clients.append(c)
         return c
 
@@ -141,6 +168,7 @@ def _test_env(extra: dict[str, str] | None) -> dict[str, str]:
         {
             "BRASS_LEASE_SECONDS": "3",
             "BRASS_SHUTDOWN_GRACE_SECONDS": "30",
+            "BRASS_TILE_ROWS": "8",  # progress, cancel and shutdown act between tiles
             "PYTHONUNBUFFERED": "1",
         }
     )
@@ -215,7 +243,8 @@ def start_server(tmp_path) -> Iterator[Callable[..., Server]]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory) -> Iterator[Server]:
-    s = launch(tmp_path_factory.mktemp("shared") / "data", workers=1)
+    limits = {"BRASS_MAX_BODY_BYTES": str(1 << 20), "BRASS_MAX_PRIMITIVES": "10000"}
+    s = launch(tmp_path_factory.mktemp("shared") / "data", workers=1, env=limits)
     yield s
     s.close_clients()
     s.stop()
