@@ -91,32 +91,47 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
             )
         return names[name]
 
+    # Collect plain tuples in one pass; the arithmetic is vectorised below
     spheres, sphere_mat, planes, plane_mat, tris, tri_mat = [], [], [], [], [], []
     sphere_ids, plane_ids, tri_ids = [], [], []
     flat = 0  # the primitive's number in document order, meshes expanded
     for obj in scene.objects:
         if isinstance(obj, Sphere):
+            spheres.append((*obj.center, obj.radius))
+            sphere_mat.append(material_index(obj.material))
             sphere_ids.append(flat)
             flat += 1
-            spheres.append([*(np.asarray(obj.center) - shift), obj.radius])
-            sphere_mat.append(material_index(obj.material))
         elif isinstance(obj, Plane):
+            planes.append((*obj.point, *obj.normal))
+            plane_mat.append(material_index(obj.material))
             plane_ids.append(flat)
             flat += 1
-            planes += [[*(np.asarray(obj.point) - shift), 0.0], [*_unit(obj.normal), 0.0]]
-            plane_mat.append(material_index(obj.material))
         else:
-            faces = obj.triangles() if isinstance(obj, Mesh) else [obj.vertices]
             assert isinstance(obj, (Mesh, Triangle))
+            faces = obj.triangles() if isinstance(obj, Mesh) else [obj.vertices]
             index = material_index(obj.material)
-            for v0, v1, v2 in faces:
-                a = np.asarray(v0, dtype=np.float64)
-                e1, e2 = np.subtract(v1, a), np.subtract(v2, a)
-                n = _unit(np.cross(e1, e2))
-                tris += [[*(a - shift), n[0]], [*e1, n[1]], [*e2, n[2]]]
-                tri_mat.append(index)
-                tri_ids.append(flat)
-                flat += 1
+            tris.extend(faces)
+            tri_mat.extend([index] * len(faces))
+            tri_ids.extend(range(flat, flat + len(faces)))
+            flat += len(faces)
+
+    sph = np.zeros((len(spheres), 4))
+    if spheres:
+        sph[:] = spheres
+        sph[:, :3] -= shift
+    pl = np.zeros((2 * len(planes), 4))
+    if planes:
+        raw = np.asarray(planes, dtype=np.float64)
+        pl[0::2, :3] = raw[:, :3] - shift
+        pl[1::2, :3] = raw[:, 3:] / np.linalg.norm(raw[:, 3:], axis=1, keepdims=True)
+    tri = np.zeros((3 * len(tris), 4))
+    if tris:
+        v = np.asarray(tris, dtype=np.float64)  # (n, 3 vertices, 3)
+        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        n = np.cross(e1, e2)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        tri[0::3, :3], tri[1::3, :3], tri[2::3, :3] = v[:, 0] - shift, e1, e2
+        tri[0::3, 3], tri[1::3, 3], tri[2::3, 3] = n[:, 0], n[:, 1], n[:, 2]
 
     lights = []
     for light in scene.lights:
@@ -148,7 +163,7 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
         return np.asarray(x, dtype=np.int32)
 
     return Packed(
-        arr(spheres), idx(sphere_mat), arr(planes), idx(plane_mat), arr(tris), idx(tri_mat),
+        sph, idx(sphere_mat), pl, idx(plane_mat), tri, idx(tri_mat),
         arr(rows), arr(lights), arr(camera), idx(sphere_ids), idx(plane_ids), idx(tri_ids),
     )  # fmt: skip
 

@@ -8,8 +8,8 @@
  *   triangles  real4 (v0, n.x), real4 (e1 = v1 - v0, n.y), real4 (e2 = v2 - v0, n.z),
  *              in BVH leaf order, n the unit geometric normal cross(e1, e2)
  *   *_box      real4 lo, real4 hi per BVH node (rounded outwards)
- *   *_link     int2 per node: interior (right child, 0), its left child
- *              next in the array; leaf (first primitive, count > 0)
+ *   *_link     int2 per node, root first: leaf (first primitive, count > 0);
+ *              interior (left child, -right child)
  *   materials  real4 (Ka, n), real4 (Kd, k_r), real4 (Ks, 0)
  *   lights     real4 (position or -unit direction, 1 point | 0 directional),
  *              real4 (colour x intensity, 0)
@@ -74,9 +74,9 @@ typedef struct {
             t_out = fmin(t_out * SPLAT(SLAB_WIDEN), hit->t);                          \
             if (any(t_in <= t_out)) {                                                 \
                 int2 l = link[node];                                                  \
-                if (l.y == 0) {                                                       \
-                    stack[sp++] = l.x;                                                \
-                    node = node + 1;                                                  \
+                if (l.y < 0) {                                                        \
+                    stack[sp++] = -l.y;                                               \
+                    node = l.x;                                                       \
                     continue;                                                         \
                 }                                                                     \
                 for (int k = l.x; k < l.x + l.y; ++k) HIT(k);                         \
@@ -181,36 +181,25 @@ inline SurfaceV gather(const Geometry *g, global const real4 *materials, HitV hi
     VSTOREI(hit.kind, kinds);
     VSTOREI(hit.index, idx);
     real lanes[15][LANES];
+    real one[15];
     // Most packets lie on one primitive: gather once and broadcast
     *uniform = all((hit.kind == kinds[0]) & (hit.index == idx[0]));
     if (*uniform) {
-        real one[15];
         gather_one(g, materials, kinds[0], idx[0], one);
-        for (int i = 0; i < 15; ++i)
-            for (int k = 0; k < LANES; ++k) lanes[i][k] = one[i];
-    } else {
-        for (int k = 0; k < LANES; ++k) {
-            real one[15];
-            gather_one(g, materials, kinds[k], idx[k], one);
-            for (int i = 0; i < 15; ++i) lanes[i][k] = one[i];
-        }
+        SurfaceV s = {SPLAT(one[0]),  SPLAT(one[1]),  SPLAT(one[2]),  SPLAT(one[3]),
+                      SPLAT(one[4]),  SPLAT(one[5]),  SPLAT(one[6]),  SPLAT(one[7]),
+                      SPLAT(one[8]),  SPLAT(one[9]),  SPLAT(one[10]), SPLAT(one[11]),
+                      SPLAT(one[12]), SPLAT(one[13]), SPLAT(one[14])};
+        return s;
     }
-    SurfaceV s;
-    s.g0 = VLOAD(lanes[0]);
-    s.g1 = VLOAD(lanes[1]);
-    s.g2 = VLOAD(lanes[2]);
-    s.g3 = VLOAD(lanes[3]);
-    s.ka_r = VLOAD(lanes[4]);
-    s.ka_g = VLOAD(lanes[5]);
-    s.ka_b = VLOAD(lanes[6]);
-    s.shin = VLOAD(lanes[7]);
-    s.kd_r = VLOAD(lanes[8]);
-    s.kd_g = VLOAD(lanes[9]);
-    s.kd_b = VLOAD(lanes[10]);
-    s.kr = VLOAD(lanes[11]);
-    s.ks_r = VLOAD(lanes[12]);
-    s.ks_g = VLOAD(lanes[13]);
-    s.ks_b = VLOAD(lanes[14]);
+    for (int k = 0; k < LANES; ++k) {
+        gather_one(g, materials, kinds[k], idx[k], one);
+        for (int i = 0; i < 15; ++i) lanes[i][k] = one[i];
+    }
+    SurfaceV s = {VLOAD(lanes[0]),  VLOAD(lanes[1]),  VLOAD(lanes[2]),  VLOAD(lanes[3]),
+                  VLOAD(lanes[4]),  VLOAD(lanes[5]),  VLOAD(lanes[6]),  VLOAD(lanes[7]),
+                  VLOAD(lanes[8]),  VLOAD(lanes[9]),  VLOAD(lanes[10]), VLOAD(lanes[11]),
+                  VLOAD(lanes[12]), VLOAD(lanes[13]), VLOAD(lanes[14])};
     return s;
 }
 
