@@ -153,4 +153,24 @@ inline real3 offset_ray(real3 p, real3 ng) {
 #endif
 }
 
+/* max(0, cos(r, v))^n with max(0, x)^0 = 1, r and v of any length.
+ * NOTE: the robust variant takes a cosine near 1 through
+ * sin^2 = |r x v|^2 / (|r|^2 |v|^2) and log1p, since r.v rounds to a
+ * multiple of 2^-24 there and the power multiplies that error by n
+ * (154/255 at n = 10^6); the naive variant keeps pow(max(0, r.v), n). */
+inline real phong_specular(real3 r, real3 v, real n) {
+#if BRASS_ROBUST
+    if (n == R(0)) return R(1);
+    real rrvv = dot(r, r) * dot(v, v);
+    real x = dot(r, v);
+    if (x <= R(0)) return R(0);
+    if (x * x <= R(0.25) * rrvv) return pow(x * rsqrt(rrvv), n);
+    real3 c = cross(r, v);
+    real s2 = fmin(dot(c, c) / rrvv, R(0.75));
+    return exp(R(0.5) * n * log1p(-s2));
+#else
+    return pow(fmax(dot(r, v), R(0)), n);
+#endif
+}
+
 #endif /* BRASS_H */

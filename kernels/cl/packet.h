@@ -86,7 +86,23 @@ typedef struct {
     realv t;
     intv kind;
     intv index;
+    intv mat;             // material of the primitive hit
+    realv gx, gy, gz, gw;  // sphere: centre, radius; plane, triangle: unit normal, 0
 } HitV;
+
+/* Record a hit where ok: the primitive's identity, material and normal data.
+ * NOTE: shadow queries never read mat and g*, so inlining drops their selects. */
+inline void keep(HitV *hit, rmask ok, realv t, int kind, int i, int mat, real4 geo) {
+    intv iok = IMASK(ok);
+    hit->t = select(hit->t, t, ok);
+    hit->kind = select(hit->kind, (intv)(kind), iok);
+    hit->index = select(hit->index, (intv)(i), iok);
+    hit->mat = select(hit->mat, (intv)(mat), iok);
+    hit->gx = select(hit->gx, SPLAT(geo.x), ok);
+    hit->gy = select(hit->gy, SPLAT(geo.y), ok);
+    hit->gz = select(hit->gz, SPLAT(geo.z), ok);
+    hit->gw = select(hit->gw, SPLAT(geo.w), ok);
+}
 
 /* The primitive each lane's ray leaves (see Skip in brass.h). */
 typedef struct {
@@ -96,7 +112,7 @@ typedef struct {
 } SkipV;
 
 /* Intersect a packet with one sphere and keep the nearer hits. */
-inline void hit_sphere(HitV *hit, v3 o, v3 d, real4 s, int i, SkipV skip) {
+inline void hit_sphere(HitV *hit, v3 o, v3 d, real4 s, int i, int mat, SkipV skip) {
     v3 f = v3_subs(o, s.xyz);
     real r = s.w;
 #if BRASS_ROBUST
@@ -133,27 +149,25 @@ inline void hit_sphere(HitV *hit, v3 o, v3 d, real4 s, int i, SkipV skip) {
     realv tf = fmax(t0, t1);
     realv t = select(tn, tf, only_far | (tn <= SPLAT(T_MIN)));
     rmask ok = valid & (t > SPLAT(T_MIN)) & (t < hit->t);
-    hit->t = select(hit->t, t, ok);
-    hit->kind = select(hit->kind, (intv)(KIND_SPHERE), IMASK(ok));
-    hit->index = select(hit->index, (intv)(i), IMASK(ok));
+    keep(hit, ok, t, KIND_SPHERE, i, mat, s);
 }
 
 /* Intersect a packet with one two-sided plane through p with unit normal n. */
-inline void hit_plane(HitV *hit, v3 o, v3 d, real3 p, real3 n, int i, SkipV skip) {
+inline void hit_plane(HitV *hit, v3 o, v3 d, real3 p, real3 n, int i, int mat, SkipV skip) {
     realv denom = v3_dots(d, n);
     realv t = (dot(p, n) - v3_dots(o, n)) / denom;
     rmask ok = (denom != SPLAT(0)) & (t > SPLAT(T_MIN)) & (t < hit->t);
 #if BRASS_ROBUST
     ok &= ~RMASK((skip.kind == KIND_PLANE) & (skip.index == i));
 #endif
-    hit->t = select(hit->t, t, ok);
-    hit->kind = select(hit->kind, (intv)(KIND_PLANE), IMASK(ok));
-    hit->index = select(hit->index, (intv)(i), IMASK(ok));
+    keep(hit, ok, t, KIND_PLANE, i, mat, (real4)(n, R(0)));
 }
 
-/* Intersect a packet with one two-sided triangle v0, v0 + e1, v0 + e2 (Moller-Trumbore). */
-inline void hit_triangle(HitV *hit, v3 o, v3 d, real3 v0, real3 e1, real3 e2, int i,
+/* Intersect a packet with one two-sided triangle v0, v0 + e1, v0 + e2 (Moller-Trumbore);
+ * the w components carry its unit normal. */
+inline void hit_triangle(HitV *hit, v3 o, v3 d, real4 v0w, real4 e1w, real4 e2w, int i, int mat,
                          SkipV skip) {
+    real3 v0 = v0w.xyz, e1 = e1w.xyz, e2 = e2w.xyz;
     v3 p = v3_cross_s(d, e2);
     realv det = v3_dots(p, e1);
     realv inv = SPLAT(1) / det;
@@ -167,9 +181,7 @@ inline void hit_triangle(HitV *hit, v3 o, v3 d, real3 v0, real3 e1, real3 e2, in
 #if BRASS_ROBUST
     ok &= ~RMASK((skip.kind == KIND_TRIANGLE) & (skip.index == i));
 #endif
-    hit->t = select(hit->t, t, ok);
-    hit->kind = select(hit->kind, (intv)(KIND_TRIANGLE), IMASK(ok));
-    hit->index = select(hit->index, (intv)(i), IMASK(ok));
+    keep(hit, ok, t, KIND_TRIANGLE, i, mat, (real4)(v0w.w, e1w.w, e2w.w, R(0)));
 }
 
 /* Move each lane's point off its surface along ng (unit length, turned to

@@ -174,7 +174,7 @@ inline real3 trace(const Geometry *g, global const real4 *materials, global cons
             }
             real3 r = R(2) * ndl * n - l;
             // NOTE: pow(0, 0) is 1, as the spec's max(0, x)^0 = 1 requires
-            real spec = pow(fmax(dot(r, v), R(0)), ka_n.w);
+            real spec = phong_specular(r, v, ka_n.w);
             shade += intensity * (kd_kr.xyz * ndl + ks * spec);
         }
         colour += weight * shade;

@@ -38,6 +38,7 @@
 #endif
 
 #define BVH_STACK 64
+#define BVH_LEAF 4  // kernels/bvh.py LEAF_SIZE: at most this many primitives make one leaf
 
 typedef struct {
     global const real4 *spheres;
@@ -110,7 +111,8 @@ inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int 
                      SPLAT(1) / select(d.z, copysign(tiny, d.z), fabs(d.z) < tiny));
 #if HAS_PLANES
     for (int i = 0; i < g->n_planes; ++i) {
-        hit_plane(hit, o, d, g->planes[2 * i].xyz, g->planes[2 * i + 1].xyz, i, skip);
+        hit_plane(hit, o, d, g->planes[2 * i].xyz, g->planes[2 * i + 1].xyz, i, g->plane_mat[i],
+                  skip);
     }
     if (any_hit) {
         rmask found = RMASK(hit->kind != KIND_NONE);
@@ -120,86 +122,67 @@ inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int 
     }
 #endif
 #if HAS_SPHERES
-    if (g->n_spheres > 0) {
-#define HIT_SPHERE(k) hit_sphere(hit, o, d, g->spheres[k], k, skip)
+#define HIT_SPHERE(k) hit_sphere(hit, o, d, g->spheres[k], k, g->sphere_mat[k], skip)
+    if (g->n_spheres <= BVH_LEAF) {
+        // A single leaf: skip the tree
+        for (int k = 0; k < g->n_spheres; ++k) HIT_SPHERE(k);
+        if (any_hit) {
+            rmask found = RMASK(hit->kind != KIND_NONE);
+            hit->t = select(hit->t, SPLAT(-1), found);
+            *occluded |= found;
+        }
+    } else {
         TRAVERSE(g->sphere_box, g->sphere_link, HIT_SPHERE, any_hit);
-#undef HIT_SPHERE
-        if (any_hit && !any(hit->t > SPLAT(0))) return;
     }
+#undef HIT_SPHERE
+    if (any_hit && !any(hit->t > SPLAT(0))) return;
 #endif
 #if HAS_TRIANGLES
     if (g->n_triangles > 0) {
 #define HIT_TRIANGLE(k)                                                                 \
-    hit_triangle(hit, o, d, g->triangles[3 * (k)].xyz, g->triangles[3 * (k) + 1].xyz,   \
-                 g->triangles[3 * (k) + 2].xyz, k, skip)
+    hit_triangle(hit, o, d, g->triangles[3 * (k)], g->triangles[3 * (k) + 1],           \
+                 g->triangles[3 * (k) + 2], k, g->triangle_mat[k], skip)
         TRAVERSE(g->triangle_box, g->triangle_link, HIT_TRIANGLE, any_hit);
 #undef HIT_TRIANGLE
     }
 #endif
 }
 
-/* Gather, lane by lane, what shading needs of each lane's primitive: the
- * geometric normal's data (sphere: centre, 1/radius; others: the unit normal,
- * flag 0) and the material. */
+/* The material of each lane's hit, fetched once per distinct material in
+ * the packet (most packets see one or two). */
 typedef struct {
-    realv g0, g1, g2, g3;  // sphere: centre, 1 / r; plane, triangle: normal, 0
     realv ka_r, ka_g, ka_b, shin, kd_r, kd_g, kd_b, kr, ks_r, ks_g, ks_b;
-} SurfaceV;
+} MaterialV;
 
-inline void gather_one(const Geometry *g, global const real4 *materials, int kind, int index,
-                       real out[15]) {
-    real4 geo = (real4)(R(0), R(0), R(1), R(0));
-    int m = 0;
-#if HAS_SPHERES
-    if (kind == KIND_SPHERE) {
-        real4 s = g->spheres[index];
-        geo = (real4)(s.xyz, R(1) / s.w);
-        m = g->sphere_mat[index];
+inline MaterialV fetch_materials(global const real4 *materials, intv mat, rmask live,
+                                 int *distinct) {
+    MaterialV s = {SPLAT(0), SPLAT(0), SPLAT(0), SPLAT(0), SPLAT(0), SPLAT(0),
+                   SPLAT(0), SPLAT(0), SPLAT(0), SPLAT(0), SPLAT(0)};
+    intv pending = IMASK(live);
+    int ids[LANES];
+    *distinct = 0;
+    while (any(pending)) {
+        // Take the material of the first pending lane
+        VSTOREI(select((intv)(-1), mat, pending), ids);
+        int m = -1;
+        for (int k = 0; k < LANES && m < 0; ++k) m = ids[k];
+        intv same = pending & (mat == m);
+        rmask sel = RMASK(same);
+        real4 a = materials[3 * m], b = materials[3 * m + 1], c = materials[3 * m + 2];
+        s.ka_r = select(s.ka_r, SPLAT(a.x), sel);
+        s.ka_g = select(s.ka_g, SPLAT(a.y), sel);
+        s.ka_b = select(s.ka_b, SPLAT(a.z), sel);
+        s.shin = select(s.shin, SPLAT(a.w), sel);
+        s.kd_r = select(s.kd_r, SPLAT(b.x), sel);
+        s.kd_g = select(s.kd_g, SPLAT(b.y), sel);
+        s.kd_b = select(s.kd_b, SPLAT(b.z), sel);
+        s.kr = select(s.kr, SPLAT(b.w), sel);
+        s.ks_r = select(s.ks_r, SPLAT(c.x), sel);
+        s.ks_g = select(s.ks_g, SPLAT(c.y), sel);
+        s.ks_b = select(s.ks_b, SPLAT(c.z), sel);
+        pending &= ~same;
+        ++*distinct;
     }
-#endif
-#if HAS_PLANES
-    if (kind == KIND_PLANE) {
-        geo = (real4)(g->planes[2 * index + 1].xyz, R(0));
-        m = g->plane_mat[index];
-    }
-#endif
-#if HAS_TRIANGLES
-    if (kind == KIND_TRIANGLE) {
-        global const real4 *t = g->triangles + 3 * index;
-        geo = (real4)(t[0].w, t[1].w, t[2].w, R(0));
-        m = g->triangle_mat[index];
-    }
-#endif
-    real4 a = materials[3 * m], b = materials[3 * m + 1], c = materials[3 * m + 2];
-    real v[15] = {geo.x, geo.y, geo.z, geo.w, a.x, a.y, a.z, a.w,
-                  b.x,   b.y,   b.z,   b.w,   c.x, c.y, c.z};
-    for (int i = 0; i < 15; ++i) out[i] = v[i];
-}
-
-inline SurfaceV gather(const Geometry *g, global const real4 *materials, HitV hit, int *uniform) {
-    int kinds[LANES], idx[LANES];
-    VSTOREI(hit.kind, kinds);
-    VSTOREI(hit.index, idx);
-    real lanes[15][LANES];
-    real one[15];
-    // Most packets lie on one primitive: gather once and broadcast
-    *uniform = all((hit.kind == kinds[0]) & (hit.index == idx[0]));
-    if (*uniform) {
-        gather_one(g, materials, kinds[0], idx[0], one);
-        SurfaceV s = {SPLAT(one[0]),  SPLAT(one[1]),  SPLAT(one[2]),  SPLAT(one[3]),
-                      SPLAT(one[4]),  SPLAT(one[5]),  SPLAT(one[6]),  SPLAT(one[7]),
-                      SPLAT(one[8]),  SPLAT(one[9]),  SPLAT(one[10]), SPLAT(one[11]),
-                      SPLAT(one[12]), SPLAT(one[13]), SPLAT(one[14])};
-        return s;
-    }
-    for (int k = 0; k < LANES; ++k) {
-        gather_one(g, materials, kinds[k], idx[k], one);
-        for (int i = 0; i < 15; ++i) lanes[i][k] = one[i];
-    }
-    SurfaceV s = {VLOAD(lanes[0]),  VLOAD(lanes[1]),  VLOAD(lanes[2]),  VLOAD(lanes[3]),
-                  VLOAD(lanes[4]),  VLOAD(lanes[5]),  VLOAD(lanes[6]),  VLOAD(lanes[7]),
-                  VLOAD(lanes[8]),  VLOAD(lanes[9]),  VLOAD(lanes[10]), VLOAD(lanes[11]),
-                  VLOAD(lanes[12]), VLOAD(lanes[13]), VLOAD(lanes[14])};
     return s;
 }
 
@@ -225,6 +208,33 @@ inline realv phong_pow(realv x, realv n, rmask live, int uniform) {
     return select(e, SPLAT(1), n == SPLAT(0));
 }
 
+/* max(0, cos(r, v))^n for each lane, accurate where the cosine is near 1.
+ * NOTE: near 1, r.v rounds to a multiple of 2^-24 and the power multiplies
+ * that error by n (154/255 at n = 10^6 on the hard cases), so there the
+ * cosine is taken through sin^2 = |r x v|^2 / (|r|^2 |v|^2), whose rounding
+ * error is relative: cos^n = exp2(n/2 log2(1 - sin^2)), the log by log1p.
+ * r and v need not have unit length.  The naive variant keeps r.v. */
+inline realv phong_spec(v3 r, v3 v, realv n, rmask live, int uniform) {
+#if BRASS_ROBUST
+    realv rr = v3_dot(r, r), vv = v3_dot(v, v);
+    realv x = v3_dot(r, v) * rsqrt(rr * vv);
+    rmask near1 = live & (x > SPLAT(R(0.5)));
+    if (!any(near1)) return phong_pow(x, n, live, uniform);
+    if (uniform && n.s0 > R(0) && !any(live & (x > SPLAT(exp2(R(-24) / n.s0)))))
+        return SPLAT(0);
+    v3 c = v3_make(r.y * v.z - r.z * v.y, r.z * v.x - r.x * v.z, r.x * v.y - r.y * v.x);
+    realv s2 = fmin(v3_dot(c, c) / (rr * vv), SPLAT(R(0.75)));
+    realv lg = log1p(-s2) * SPLAT(R(0.5 * 1.4426950408889634));  // log2(cos)
+    if (any(live & (x > SPLAT(0)) & ~near1))
+        lg = select(log2(fmax(x, SPLAT(REAL_MIN))), lg, near1);
+    realv e = exp2(n * lg);
+    e = select(e, SPLAT(0), x <= SPLAT(0));
+    return select(e, SPLAT(1), n == SPLAT(0));
+#else
+    return phong_pow(v3_dot(r, v), n, live, uniform);
+#endif
+}
+
 /* Trace one packet of camera rays through up to DEPTH_LIMIT mirror bounces. */
 inline v3 trace(const Geometry *g, global const real4 *materials, global const real4 *lights,
                 int n_lights, real3 background, real3 ambient, v3 o, v3 d, int max_depth,
@@ -236,6 +246,8 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
 
     for (int depth = 0; depth <= DEPTH_LIMIT; ++depth) {
         HitV hit = {select(SPLAT(-1), SPLAT(T_FAR), active), (intv)(KIND_NONE), (intv)(-1)};
+        hit.mat = (intv)(0);
+        hit.gx = hit.gy = hit.gz = hit.gw = SPLAT(0);
         rmask none = (rmask)(0);
         intersect(g, &hit, o, d, skip, 0, &none);
 
@@ -249,12 +261,14 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
         if (!any(active)) break;
 
         // Build the shading frame; N faces the incoming ray (N.d <= 0)
-        int uniform;
-        SurfaceV s = gather(g, materials, hit, &uniform);
+        int distinct;
+        MaterialV s = fetch_materials(materials, hit.mat, active, &distinct);
+        int uniform = distinct == 1;
         v3 p = v3_mad(d, hit.t, o);
         rmask is_sphere = RMASK(hit.kind == KIND_SPHERE);
-        v3 c = v3_make(s.g0, s.g1, s.g2);
-        v3 ng = v3_select(c, v3_scale(v3_sub(p, c), s.g3), is_sphere);
+        v3 c = v3_make(hit.gx, hit.gy, hit.gz);
+        realv inv_r = SPLAT(1) / select(SPLAT(1), hit.gw, is_sphere);
+        v3 ng = v3_select(c, v3_scale(v3_sub(p, c), inv_r), is_sphere);
         rmask back = v3_dot(ng, d) > SPLAT(0);
         v3 n = v3_select(ng, v3_neg(ng), back);
         v3 v = v3_neg(d);
@@ -284,13 +298,15 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
                 SkipV self = {hit.kind, hit.index, IMASK(is_sphere & inward)};
                 v3 origin = offset_packet(p, v3_select(ng, v3_neg(ng), inward));
                 HitV sh = {select(SPLAT(-1), t_max, lit), (intv)(KIND_NONE), (intv)(-1)};
+                sh.mat = (intv)(0);
+                sh.gx = sh.gy = sh.gz = sh.gw = SPLAT(0);
                 rmask blocked = (rmask)(0);
                 intersect(g, &sh, origin, l, self, 1, &blocked);
                 lit &= ~blocked;
                 if (!any(lit)) continue;
             }
             v3 r = v3_sub(v3_scale(n, R(2) * ndl), l);
-            realv spec = phong_pow(v3_dot(r, v), s.shin, lit, uniform);
+            realv spec = phong_spec(r, v, s.shin, lit, uniform);
             shade.x += select(SPLAT(0), intensity.x * (s.kd_r * ndl + s.ks_r * spec), lit);
             shade.y += select(SPLAT(0), intensity.y * (s.kd_g * ndl + s.ks_g * spec), lit);
             shade.z += select(SPLAT(0), intensity.z * (s.kd_b * ndl + s.ks_b * spec), lit);
@@ -393,6 +409,8 @@ kernel void primary_hits(GEOMETRY_PARAMS, global const real4 *camera, int width,
                                 f.z + u * r.z + w * up.z));
     SkipV none = {(intv)(KIND_NONE), (intv)(-1), (intv)(0)};
     HitV hit = {SPLAT(T_FAR), (intv)(KIND_NONE), (intv)(-1)};
+    hit.mat = (intv)(0);
+    hit.gx = hit.gy = hit.gz = hit.gw = SPLAT(0);
     rmask unused = (rmask)(0);
     intersect(&g, &hit, v3_splat(camera[0].xyz), d, none, 0, &unused);
     int kinds[LANES], idx[LANES];
