@@ -37,7 +37,9 @@ class Settings(BaseSettings):
 
     # --- the HTTP API
     host: str = Field("127.0.0.1", description="address `brass serve` binds to")
-    port: Annotated[int, Field(ge=0, le=65535)] = 8000
+    port: Annotated[int, Field(ge=0, le=65535)] = Field(
+        8000, description="port `brass serve` listens on"
+    )
     token: SecretStr | None = Field(
         None, description="bearer token every /v1 call must carry; none: no auth, loopback only"
     )
@@ -51,7 +53,9 @@ class Settings(BaseSettings):
         30.0, description="a running job's lease; a worker that stops renewing it loses the job"
     )
     max_attempts: Annotated[int, Field(ge=1)] = Field(
-        3, description="times a job is started before it is failed"
+        3,
+        description="claims of a job that may be lost (its worker died or hung) before the "
+        "job is failed; set on each job when it is submitted",
     )
     poll_seconds: Annotated[float, Field(gt=0)] = Field(
         0.5, description="how often an idle worker looks for a queued job"
@@ -87,8 +91,12 @@ class Settings(BaseSettings):
     max_primitives: Annotated[int, Field(ge=1)] = Field(
         100_000, description="spheres + planes + triangles + mesh faces (422 beyond)"
     )
-    max_lights: Annotated[int, Field(ge=0)] = 64
-    max_materials: Annotated[int, Field(ge=0)] = 1024
+    max_lights: Annotated[int, Field(ge=0)] = Field(
+        64, description="lights in a scene (422 beyond)"
+    )
+    max_materials: Annotated[int, Field(ge=0)] = Field(
+        1024, description="materials a scene defines (422 beyond)"
+    )
     max_queue: Annotated[int, Field(ge=1)] = Field(
         1000, description="queued jobs beyond which a submission is refused (429)"
     )

@@ -409,3 +409,19 @@ def test_openapi_and_docs(api):
 
 def test_job_states_are_the_api_states():
     assert {s.value for s in JobStatus} == {"queued", "running", "succeeded", "failed", "cancelled"}
+
+
+def test_idempotency_key_too_long_422(api):
+    problem = assert_problem(
+        submit(api, headers={"Idempotency-Key": "k" * 256}), 422, "header.idempotency-key"
+    )
+    assert problem["errors"][0]["path"] == "header.idempotency-key"
+    assert queued(api) == []
+
+
+def test_every_setting_is_documented():
+    from tests.service.conftest import REPO
+
+    doc = (REPO / "docs" / "service.md").read_text()
+    missing = [name for name in Settings.model_fields if f"`BRASS_{name.upper()}`" not in doc]
+    assert not missing, f"settings not in docs/service.md: {missing}"

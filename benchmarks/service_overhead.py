@@ -1,0 +1,246 @@
+"""What the service adds on top of a render: latency, throughput, a large image.
+
+Starts real ``brass serve`` subprocesses (uvicorn on 127.0.0.1, a free port, real
+worker processes, a SQLite file in a temporary data directory) and measures:
+
+1. Overhead per job: for a 64×64 brass sphere, the time from ``POST /v1/jobs`` to
+   the PNG downloaded, minus the job's own ``render_seconds``; median and p95 over
+   ``--jobs`` jobs submitted one after another (1 worker). The client polls the job
+   every ``--client-poll`` seconds, which adds up to that much.
+2. Throughput of small jobs (64×64) with 1 and 2 workers: ``--jobs`` jobs submitted
+   at once, jobs per second from the first POST to the last job finished.
+3. A 1920×1080 brass sphere end to end (POST to PNG downloaded) against a direct
+   ``kernels.render.render()`` (+ PNG encoding) in this process, in the same run.
+
+    python benchmarks/service_overhead.py            # about two minutes here
+    python benchmarks/service_overhead.py --jobs 50  # quicker
+
+The worker's idle poll interval (``BRASS_POLL_SECONDS``, default 0.5 s) bounds how
+soon an idle worker sees a new job; ``--poll-seconds`` sets it for the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+JSON = {"Content-Type": "application/json"}
+
+
+def scene(width: int, height: int) -> bytes:
+    doc = json.loads((REPO / "examples" / "brass-sphere.json").read_text())
+    doc["camera"].update(width=width, height=height)
+    return json.dumps(doc).encode()
+
+
+class Server:
+    def __init__(self, data_dir: Path, workers: int, poll_seconds: float):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
+        env["BRASS_POLL_SECONDS"] = str(poll_seconds)
+        env["BRASS_MAX_QUEUE"] = "100000"
+        self.log = open(data_dir.parent / f"serve-{self.port}.log", "wb")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "service",
+                "serve",
+                "--port",
+                str(self.port),
+                "--data-dir",
+                str(data_dir),
+            ]
+            + ["--workers", str(workers), "--log-level", "warning"],
+            cwd=REPO,
+            env=env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
+        self.client = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=120)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise SystemExit(
+                    f"brass serve exited with {self.proc.returncode}; see {self.log.name}"
+                )
+            with contextlib.suppress(httpx.HTTPError):
+                if self.client.get("/healthz").status_code == 200:
+                    return
+            time.sleep(0.1)
+        raise SystemExit("brass serve did not start")
+
+    def submit(self, body: bytes) -> dict:
+        r = self.client.post("/v1/jobs", content=body, headers=JSON)
+        r.raise_for_status()
+        return r.json()
+
+    def wait(self, job: dict, poll: float) -> dict:
+        url = job["links"]["self"]
+        while (job := self.client.get(url).json())["status"] not in (
+            "succeeded",
+            "failed",
+            "cancelled",
+        ):
+            time.sleep(poll)
+        if job["status"] != "succeeded":
+            raise SystemExit(f"job {job['id']} {job['status']}: {job.get('error')}")
+        return job
+
+    def image(self, job: dict) -> bytes:
+        r = self.client.get(job["links"]["image"])
+        r.raise_for_status()
+        return r.content
+
+    def round_trip(self, body: bytes, poll: float) -> tuple[float, dict]:
+        t0 = time.perf_counter()
+        job = self.wait(self.submit(body), poll)
+        self.image(job)
+        return time.perf_counter() - t0, job
+
+    def close(self) -> None:
+        self.client.close()
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout=120)
+        self.log.close()
+
+
+def _time(iso: str) -> float:
+    return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
+
+
+def p95(values: list[float]) -> float:
+    return statistics.quantiles(values, n=20, method="inclusive")[18]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--jobs", type=int, default=200, help="jobs per measurement (default 200)")
+    parser.add_argument(
+        "--poll-seconds",
+        type=float,
+        default=0.5,
+        help="the workers' idle poll (BRASS_POLL_SECONDS)",
+    )
+    parser.add_argument(
+        "--client-poll", type=float, default=0.005, help="how often the client polls a job"
+    )
+    parser.add_argument(
+        "--skip-large", action="store_true", help="leave out the 1920×1080 comparison"
+    )
+    args = parser.parse_args()
+
+    small = scene(64, 64)
+    rows: list[tuple[str, str]] = []
+    with tempfile.TemporaryDirectory(prefix="brass-bench-") as tmp:
+        tmp = Path(tmp)
+
+        # 1. overhead per job, and 3. the large image, on one server with one worker
+        server = Server(tmp / "one", 1, args.poll_seconds)
+        try:
+            for _ in range(3):  # warm-up: kernel builds, PoCL cache, first connections
+                server.round_trip(small, args.client_poll)
+            overheads, totals, renders = [], [], []
+            for _ in range(args.jobs):
+                total, job = server.round_trip(small, args.client_poll)
+                totals.append(total)
+                renders.append(job["stats"]["render_seconds"])
+                overheads.append(total - job["stats"]["render_seconds"])
+            rows += [
+                ("64×64: POST → PNG, median", f"{statistics.median(totals) * 1e3:.1f} ms"),
+                ("64×64: render_seconds, median", f"{statistics.median(renders) * 1e3:.1f} ms"),
+                (
+                    "64×64: overhead (total − render), median",
+                    f"{statistics.median(overheads) * 1e3:.1f} ms",
+                ),
+                ("64×64: overhead, p95", f"{p95(overheads) * 1e3:.1f} ms"),
+            ]
+            if not args.skip_large:
+                rows += large_image(server, args.client_poll)
+        finally:
+            server.close()
+
+        # 2. throughput with 1 and 2 workers
+        for workers in (1, 2):
+            server = Server(tmp / f"tp{workers}", workers, args.poll_seconds)
+            try:
+                for _ in range(2 * workers):
+                    server.round_trip(small, args.client_poll)
+                t0 = time.perf_counter()
+                jobs = [server.submit(small) for _ in range(args.jobs)]
+                submitted = time.perf_counter() - t0
+                done = [server.wait(job, 0.02) for job in jobs]
+                elapsed = time.perf_counter() - t0
+            finally:
+                server.close()
+            busy = sum(j["stats"]["render_seconds"] for j in done)
+            first = min(_time(j["started_at"]) for j in done)
+            last = max(_time(j["finished_at"]) for j in done)
+            w = f"{workers} worker{'s' if workers > 1 else ''}"
+            rows += [
+                (f"64×64, {w}: jobs/s, first POST → last done", f"{args.jobs / elapsed:.1f}"),
+                (
+                    f"64×64, {w}: jobs/s, first start → last finish",
+                    f"{args.jobs / (last - first):.1f}",
+                ),
+                (f"64×64, {w}: the {args.jobs} POSTs took", f"{submitted:.2f} s"),
+                (
+                    f"64×64, {w}: rendering's share of worker time",
+                    f"{busy / elapsed / workers * 100:.0f} %",
+                ),
+            ]
+
+    width = max(len(r[0]) for r in rows)
+    print(
+        f"\nbrass service overhead ({args.jobs} jobs, worker poll {args.poll_seconds} s, client poll {args.client_poll} s)"
+    )
+    print(f"{'measurement'.ljust(width)}  value")
+    print(f"{'-' * width}  {'-' * 20}")
+    for name, value in rows:
+        print(f"{name.ljust(width)}  {value}")
+    return 0
+
+
+def large_image(server: Server, client_poll: float) -> list[tuple[str, str]]:
+    from kernels.image import encode_image
+    from kernels.render import render
+    from kernels.scene import parse_scene
+
+    body = scene(1920, 1080)
+    server.round_trip(body, client_poll)  # warm-up (build of this variant is cached then)
+    total, job = server.round_trip(body, client_poll)
+    parsed = parse_scene(body)
+    render(parsed)  # warm-up
+    t0 = time.perf_counter()
+    result = render(parsed)
+    t1 = time.perf_counter()
+    encode_image(result.image, "png")
+    t2 = time.perf_counter()
+    return [
+        ("1920×1080: POST → PNG downloaded (service)", f"{total * 1e3:.0f} ms"),
+        ("1920×1080: the job's render_seconds", f"{job['stats']['render_seconds'] * 1e3:.0f} ms"),
+        ("1920×1080: direct render() in process", f"{(t1 - t0) * 1e3:.0f} ms"),
+        ("1920×1080: direct render() + PNG encode", f"{(t2 - t0) * 1e3:.0f} ms"),
+    ]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
