@@ -111,15 +111,16 @@ typedef struct {
     intv far_only;
 } SkipV;
 
-/* Intersect a packet with one sphere and keep the nearer hits. */
-inline void hit_sphere(HitV *hit, v3 o, v3 d, real4 s, int i, int mat, SkipV skip) {
+/* Intersect a packet with one sphere and keep the nearer hits; a = d.d and
+ * inv_a = 1 / a are the caller's, shared by every sphere. */
+inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int i, int mat,
+                       SkipV skip) {
     v3 f = v3_subs(o, s.xyz);
     real r = s.w;
 #if BRASS_ROBUST
     // Compute the discriminant as r^2 - |f - (f.d / d.d) d|^2 (Ray Tracing Gems, ch. 7)
-    realv a = v3_dot(d, d);
     realv b = -v3_dot(f, d);
-    v3 l = v3_mad(d, b / a, f);
+    v3 l = v3_mad(d, b * inv_a, f);
     realv disc = r * r - v3_dot(l, l);
     rmask valid = disc >= SPLAT(0);
     if (!any(valid)) return;
@@ -128,7 +129,7 @@ inline void hit_sphere(HitV *hit, v3 o, v3 d, real4 s, int i, int mat, SkipV ski
     // (copysign never yields 0: a ray from the centre gets the roots -r, r)
     realv q = b + copysign(sqrt(a * fmax(disc, SPLAT(0))), b);
     realv t0 = c / q;
-    realv t1 = q / a;
+    realv t1 = q * inv_a;
     // A lane leaving this sphere's inside may hit only the far root; its outside, nothing
     intv self = (skip.kind == KIND_SPHERE) & (skip.index == i);
     rmask only_far = RMASK(self & (skip.far_only != 0));

@@ -61,6 +61,13 @@ typedef struct {
  * With ANY_HIT, lanes that found a hit retire at once (shadow rays). */
 #define TRAVERSE(box, link, HIT, ANY_HIT)                                             \
     do {                                                                              \
+        if (!have_inv) {                                                              \
+            /* Guard zero components so the slab test never computes 0 * inf */    \
+            inv = v3_make(SPLAT(1) / select(d.x, copysign(tiny, d.x), fabs(d.x) < tiny), \
+                          SPLAT(1) / select(d.y, copysign(tiny, d.y), fabs(d.y) < tiny), \
+                          SPLAT(1) / select(d.z, copysign(tiny, d.z), fabs(d.z) < tiny)); \
+            have_inv = 1;                                                             \
+        }                                                                             \
         int stack[BVH_STACK];                                                         \
         int sp = 0, node = 0;                                                         \
         for (;;) {                                                                    \
@@ -104,11 +111,10 @@ typedef struct {
  * and flag it in *occluded. */
 inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int any_hit,
                       rmask *occluded) {
-    // Guard zero components so the slab test never computes 0 * inf
+    // The slab test's inverse direction is made on first use (TRAVERSE)
     realv tiny = SPLAT(1e-30);
-    v3 inv = v3_make(SPLAT(1) / select(d.x, copysign(tiny, d.x), fabs(d.x) < tiny),
-                     SPLAT(1) / select(d.y, copysign(tiny, d.y), fabs(d.y) < tiny),
-                     SPLAT(1) / select(d.z, copysign(tiny, d.z), fabs(d.z) < tiny));
+    v3 inv;
+    int have_inv = 0;
 #if HAS_PLANES
     for (int i = 0; i < g->n_planes; ++i) {
         hit_plane(hit, o, d, g->planes[2 * i].xyz, g->planes[2 * i + 1].xyz, i, g->plane_mat[i],
@@ -122,7 +128,9 @@ inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int 
     }
 #endif
 #if HAS_SPHERES
-#define HIT_SPHERE(k) hit_sphere(hit, o, d, g->spheres[k], k, g->sphere_mat[k], skip)
+    realv a = v3_dot(d, d);
+    realv inv_a = SPLAT(1) / a;
+#define HIT_SPHERE(k) hit_sphere(hit, o, d, a, inv_a, g->spheres[k], k, g->sphere_mat[k], skip)
     if (g->n_spheres <= BVH_LEAF) {
         // A single leaf: skip the tree
         for (int k = 0; k < g->n_spheres; ++k) HIT_SPHERE(k);
@@ -218,7 +226,8 @@ inline realv phong_spec(v3 r, v3 v, realv n, rmask live, int uniform) {
 #if BRASS_ROBUST
     realv rr = v3_dot(r, r), vv = v3_dot(v, v);
     realv x = v3_dot(r, v) * rsqrt(rr * vv);
-    rmask near1 = live & (x > SPLAT(R(0.5)));
+    // Below n = 256 the rounding of r.v costs under n 2^-24 < 2e-5: keep the plain form
+    rmask near1 = live & (x > SPLAT(R(0.5))) & (n > SPLAT(R(256)));
     if (!any(near1)) return phong_pow(x, n, live, uniform);
     if (uniform && n.s0 > R(0) && !any(live & (x > SPLAT(exp2(R(-24) / n.s0)))))
         return SPLAT(0);
@@ -331,13 +340,15 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
 
 /* The lane's pixel: lanes fill a BLOCK_W x BLOCK_H block row by row. */
 inline void lane_pixels(int bx, int by, realv *px, realv *py) {
-    real lx[LANES], ly[LANES];
-    for (int k = 0; k < LANES; ++k) {
-        lx[k] = bx * BLOCK_W + k % BLOCK_W;
-        ly[k] = by * BLOCK_H + k / BLOCK_W;
-    }
-    *px = VLOAD(lx);
-    *py = VLOAD(ly);
+#if LANES == 16
+    const realv lx = (realv)(0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3);
+    const realv ly = (realv)(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
+#else
+    const realv lx = (realv)(0, 1, 2, 3, 0, 1, 2, 3);
+    const realv ly = (realv)(0, 0, 0, 0, 1, 1, 1, 1);
+#endif
+    *px = lx + (real)(bx * BLOCK_W);
+    *py = ly + (real)(by * BLOCK_H);
 }
 
 #define GEOMETRY_PARAMS                                                                    \
