@@ -45,6 +45,18 @@ class RenderResult:
 _TILE_PIXELS = 1 << 18
 
 
+# One fixed work-group size: PoCL compiles a work-group function per local
+# size at the first launch (0.2-0.3 s here), so letting it choose by image
+# size would pay that for every new resolution.  Sizes from 1 to 32 work-items
+# measured the same speed.  The global size is padded to a multiple (the
+# kernels ignore work-items past the image).
+LOCAL_SIZE = (8, 1)
+
+
+def _pad(n: int) -> int:
+    return -(-n // LOCAL_SIZE[0]) * LOCAL_SIZE[0]
+
+
 @dataclass
 class Packed:
     """A scene flattened into the kernel's arrays (float64 here)."""
@@ -310,8 +322,8 @@ class Renderer:
         args += [self._buffer(dev.arrays["camera"]), np.int32(cam.width), np.int32(cam.height),
                  out]  # fmt: skip
         kernel.set_args(*args)
-        grid = (-(-cam.width // bw), -(-cam.height // bh))
-        cl.enqueue_nd_range_kernel(self.queue, kernel, grid, None)
+        grid = (_pad(-(-cam.width // bw)), -(-cam.height // bh))
+        cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE)
         cl.enqueue_copy(self.queue, ids, out)
         del args
         # Map (kind, index within kind) to the document's flattened numbering
@@ -364,11 +376,11 @@ class Renderer:
             # Tiles are bands of whole block rows, launched through the global offset
             rows = tile_rows or max(1, _TILE_PIXELS // width)
             rows = max(bh, -(-rows // bh) * bh)
-            blocks_x = -(-width // bw)
+            blocks_x = _pad(-(-width // bw))
             for row0 in range(0, height, rows):
                 n = min(rows, height - row0)
                 grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
-                cl.enqueue_nd_range_kernel(self.queue, kernel, grid, None, offset)
+                cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE, offset)
                 self.queue.finish()
                 done = (row0 + n) / height
                 if progress is not None:
