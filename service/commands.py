@@ -366,6 +366,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     if args.idempotency_key:
         headers["Idempotency-Key"] = args.idempotency_key
     params = {"priority": args.priority} if args.priority else None
+    job = None
     with _client(args) as client:
         try:
             job = _request(
@@ -384,6 +385,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
         except ClientError as exc:
             return _fail(exc.code, str(exc))
         except KeyboardInterrupt:
+            if job is None:
+                return _fail(130, "interrupted")
             return _fail(130, f"stopped waiting; job {job['id']} goes on (brass jobs shows it)")
     out = Path(args.output or f"{job['id']}{_extension(image.headers.get('content-type'))}")
     out.write_bytes(image.content)

@@ -123,10 +123,12 @@ class Server:
         return c
 
     def worker_pids(self) -> list[int]:
-        path = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
-        with contextlib.suppress(OSError):
-            return [int(p) for p in path.read_text().split()]
-        return []
+        """The server's child processes (of any of its threads: restarts come from one)."""
+        pids = []
+        for children in Path(f"/proc/{self.proc.pid}/task").glob("*/children"):
+            with contextlib.suppress(OSError):
+                pids += [int(p) for p in children.read_text().split()]
+        return sorted(pids)
 
     def output(self) -> str:
         return self.log.read_text(errors="replace")

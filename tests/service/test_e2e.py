@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import select
+import signal
 import socket
 import subprocess
 import sys
@@ -268,3 +270,14 @@ def test_auth_and_image_expiry(start_server, tmp_path):
     assert r.returncode == 0 and job["id"] in r.stdout
     r = run_cli("jobs", "--server", server.url)
     assert r.returncode == 1 and "401" in r.stderr
+
+
+def test_dead_worker_is_restarted(server, http):
+    (old,) = server.worker_pids()
+    os.kill(old, signal.SIGKILL)
+    deadline = time.monotonic() + 20
+    while (pids := server.worker_pids()) in ([], [old]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert pids and old not in pids, pids
+    job = wait_job(http, post(http, example("brass-sphere.json", 32, 24)).json()["id"])
+    assert job["status"] == "succeeded"

@@ -208,12 +208,20 @@ def get_image(
 ):
     """The rendered image (409 until the job has succeeded, 410 once expired)."""
     job = _get(store, job_id)
+    if job.finished and job.status is not JobStatus.SUCCEEDED:
+        reason = f": {job.error}" if job.error else ""
+        raise Problem(
+            409,
+            f"job {job.id} ended {job.status.value}{reason}; it has no image",
+            type="no-image",
+            title="The job has no image",
+        )
     if job.status is not JobStatus.SUCCEEDED:
         raise Problem(
             409,
             f"job {job.id} is {job.status.value}: its image exists once it has succeeded",
-            type="image-not-ready" if not job.finished else "no-image",
-            title="No image yet" if not job.finished else "The job has no image",
+            type="image-not-ready",
+            title="No image yet",
         )
     expired = Problem(
         410,
