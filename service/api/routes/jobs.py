@@ -60,10 +60,11 @@ async def read_body(request: Request, limit: int) -> bytes:
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
-            if int(declared) > limit:
-                raise too_large
+            declared_size = int(declared)
         except ValueError:
             raise Problem(400, "the Content-Length header is not a number") from None
+        if declared_size > limit:
+            raise too_large
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
@@ -153,10 +154,7 @@ async def submit_job(
             type="idempotency-key-reused",
             title="Idempotency-Key reused",
         ) from None
-    location = f"/v1/jobs/{job.id}"
-    if created:
-        return _job_response(job, 202, {"Location": location})
-    return _job_response(job, 200, {"Location": location})
+    return _job_response(job, 202 if created else 200, {"Location": f"/v1/jobs/{job.id}"})
 
 
 @router.get("", response_model=JobList, responses=problem_responses(401, 422))
@@ -168,7 +166,9 @@ def list_jobs(
 ):
     """List jobs, newest first, a page at a time."""
     try:
-        jobs, next_cursor = store.list(status=status, limit=limit, cursor=cursor)
+        jobs, next_cursor = store.list(
+            status=status, limit=limit, cursor=cursor, include_scene=False
+        )
     except InvalidCursor as exc:
         raise Problem(
             422,
