@@ -21,16 +21,11 @@ import threading
 import time
 from pathlib import Path
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+from service.cli import EXIT_FAILED, EXIT_OK, EXIT_USAGE, _fail
 
 log = logging.getLogger("brass.serve")
 
 __all__ = ["WorkerPool", "register"]
-
-
-def _fail(code: int, message: str) -> int:
-    print(f"brass: {message}", file=sys.stderr)
-    return code
 
 
 def _settings(**overrides):

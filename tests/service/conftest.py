@@ -152,16 +152,30 @@ class Server:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         self.proc.wait(timeout=10)
-        for pid in victims[:-1]:  # not our children: wait until they are gone
-            deadline = time.monotonic() + 10
-            while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
-                with contextlib.suppress(ChildProcessError):
-                    os.waitpid(pid, os.WNOHANG)
-                time.sleep(0.05)
+        assert wait_gone(victims[:-1], timeout=10)
 
     def close_clients(self) -> None:
         for c in self.clients:
             c.close()
+
+
+def alive(pid: int) -> bool:
+    """``pid`` exists and is not a zombie (which its new parent may be slow to reap)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rpartition(")")[2].split()[0] != "Z"
+
+
+def wait_gone(pids: list[int], timeout: float) -> bool:
+    """Wait until none of ``pids`` (not our children) is alive; False on timeout."""
+    deadline = time.monotonic() + timeout
+    while any(alive(pid) for pid in pids):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 def _test_env(extra: dict[str, str] | None) -> dict[str, str]:

@@ -12,7 +12,7 @@ import pytest
 
 from jobs.store import JobStore
 from kernels.image import read_image
-from tests.service.conftest import JSON, example, wait_job
+from tests.service.conftest import JSON, example, wait_gone, wait_job
 
 
 def submit_mix(client, heavy_doc: dict, heavy: int, small: int) -> list[str]:
@@ -92,10 +92,7 @@ def test_sigkill_server_only_workers_hand_back(start_server, tmp_path, heavy_doc
     assert len(workers) == 1
     server.proc.kill()
     server.proc.wait(timeout=10)
-    deadline = time.monotonic() + 20
-    while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(Path(f"/proc/{pid}").exists() for pid in workers), "orphan worker still running"
+    assert wait_gone(workers, timeout=20), "orphan worker still running"
 
     again = start_server(data, workers=1)
     by_job = assert_all_succeeded_once(again.client(), data, ids)
@@ -114,7 +111,7 @@ def test_sigterm_stops_cleanly(start_server, tmp_path, heavy_doc):
     t0 = time.monotonic()
     assert server.stop(timeout=30) == 0
     assert time.monotonic() - t0 < 15
-    assert not any(Path(f"/proc/{pid}").exists() for pid in workers)
+    assert wait_gone(workers, timeout=5)
     log = server.output()
     assert "Traceback" not in log, log[-3000:]
 
