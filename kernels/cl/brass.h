@@ -131,6 +131,17 @@ inline real intersect_triangle(real3 o, real3 d, real3 v0, real3 e1, real3 e2) {
     return t > T_MIN ? t : T_FAR;
 }
 
+/* Ulps per unit of normal that offset_ray moves a point.  Waechter & Binder
+ * use 256, for hit points from any intersector.  Here a ray never hits the
+ * primitive it leaves (identity), planes' and triangles' hit points are
+ * snapped onto their plane (a few ulps off), spheres' come from the stable
+ * roots (a few ulps): the offset only has to clear another surface through
+ * the same point.  256 ulps are 0.25 units at 10^4 from the camera, which
+ * shifted reflections and shadows by that much (4 % of pixels beyond 2/255
+ * on the hard case "telephoto 1e4"; 0.07 % with 16; no acne on coincident
+ * surfaces seen from 10^4 down to 4; benchmarks/hard_cases.py). */
+#define OFFSET_ULPS 16
+
 /* Move a point off its surface along the geometric normal ng (turned to the
  * side the new ray leaves from) by a few ulps of its own magnitude, so that
  * a neighbouring surface through the same point is not hit at t ~ 0
@@ -138,11 +149,12 @@ inline real intersect_triangle(real3 o, real3 d, real3 v0, real3 e1, real3 e2) {
 inline real3 offset_ray(real3 p, real3 ng) {
 #if BRASS_ROBUST
 #if BRASS_FP64
-    const double origin = 1.0 / 32.0, float_scale = 1.0 / 1099511627776.0, int_scale = 256.0;
+    const double origin = 1.0 / 32.0, float_scale = 1.0 / 1099511627776.0,
+                 int_scale = OFFSET_ULPS;
     long3 of = convert_long3(int_scale * ng);
     double3 pi = as_double3(as_long3(p) + select(of, -of, as_long3(p) < 0));
 #else
-    const float origin = 1.0f / 32.0f, float_scale = 1.0f / 65536.0f, int_scale = 256.0f;
+    const float origin = 1.0f / 32.0f, float_scale = 1.0f / 65536.0f, int_scale = OFFSET_ULPS;
     int3 of = convert_int3(int_scale * ng);
     float3 pi = as_float3(as_int3(p) + select(of, -of, as_int3(p) < 0));
 #endif

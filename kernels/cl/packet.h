@@ -87,7 +87,7 @@ typedef struct {
     intv kind;
     intv index;
     intv mat;             // material of the primitive hit
-    realv gx, gy, gz, gw;  // sphere: centre, radius; plane, triangle: unit normal, 0
+    realv gx, gy, gz, gw;  // sphere: centre, radius; plane, triangle: unit normal n, n.(a point)
 } HitV;
 
 /* Record a hit where ok: the primitive's identity, material and normal data.
@@ -161,7 +161,7 @@ inline void hit_plane(HitV *hit, v3 o, v3 d, real3 p, real3 n, int i, int mat, S
 #if BRASS_ROBUST
     ok &= ~RMASK((skip.kind == KIND_PLANE) & (skip.index == i));
 #endif
-    keep(hit, ok, t, KIND_PLANE, i, mat, (real4)(n, R(0)));
+    keep(hit, ok, t, KIND_PLANE, i, mat, (real4)(n, dot(p, n)));
 }
 
 /* Intersect a packet with one two-sided triangle v0, v0 + e1, v0 + e2 (Moller-Trumbore);
@@ -182,20 +182,21 @@ inline void hit_triangle(HitV *hit, v3 o, v3 d, real4 v0w, real4 e1w, real4 e2w,
 #if BRASS_ROBUST
     ok &= ~RMASK((skip.kind == KIND_TRIANGLE) & (skip.index == i));
 #endif
-    keep(hit, ok, t, KIND_TRIANGLE, i, mat, (real4)(v0w.w, e1w.w, e2w.w, R(0)));
+    real3 n = (real3)(v0w.w, e1w.w, e2w.w);
+    keep(hit, ok, t, KIND_TRIANGLE, i, mat, (real4)(n, dot(n, v0)));
 }
 
 /* Move each lane's point off its surface along ng (unit length, turned to
  * the side the new ray leaves from) by a few ulps of its own magnitude
- * (Ray Tracing Gems, ch. 6, Waechter & Binder; offset_ray in brass.h). */
+ * (Ray Tracing Gems, ch. 6, Waechter & Binder; offset_ray and OFFSET_ULPS in brass.h). */
 inline realv offset_c(realv p, realv n) {
 #if BRASS_FP64
-    long8 of = convert_long8(256.0 * n);
+    long8 of = convert_long8((double)OFFSET_ULPS * n);
     long8 pi = as_long8(p);
     realv moved = as_double8(pi + select(of, -of, pi < 0));
     return select(moved, p + n * (1.0 / 1099511627776.0), fabs(p) < 1.0 / 32.0);
 #else
-    int16 of = convert_int16(256.0f * n);
+    int16 of = convert_int16((float)OFFSET_ULPS * n);
     int16 pi = as_int16(p);
     realv moved = as_float16(pi + select(of, -of, pi < 0));
     return select(moved, p + n * (1.0f / 65536.0f), fabs(p) < 1.0f / 32.0f);

@@ -97,11 +97,23 @@ inline real3 geometric_normal(const Geometry *g, Hit hit, real3 p) {
 #endif
 #if HAS_TRIANGLES
     if (hit.kind == KIND_TRIANGLE) {
+        // The host's float64 unit normal: a sliver's float32 edges may be parallel
         global const real4 *tri = g->triangles + 3 * hit.index;
-        return normalize(cross(tri[1].xyz, tri[2].xyz));
+        return (real3)(tri[0].w, tri[1].w, tri[2].w);
     }
 #endif
     return (real3)(R(0), R(0), R(1));
+}
+
+/* A point of the plane or triangle hit (unused for a sphere). */
+inline real3 surface_point(const Geometry *g, Hit hit) {
+#if HAS_PLANES
+    if (hit.kind == KIND_PLANE) return g->planes[2 * hit.index].xyz;
+#endif
+#if HAS_TRIANGLES
+    if (hit.kind == KIND_TRIANGLE) return g->triangles[3 * hit.index].xyz;
+#endif
+    return (real3)(R(0));
 }
 
 inline int material_of(const Geometry *g, Hit hit) {
@@ -142,6 +154,11 @@ inline real3 trace(const Geometry *g, global const real4 *materials, global cons
         // Build the shading frame; N faces the incoming ray (N.d <= 0)
         real3 p = o + hit.t * d;
         real3 ng = geometric_normal(g, hit, p);
+#if BRASS_ROBUST
+        // Snap a plane's or triangle's hit onto its plane: o + t d carries t's rounding,
+        // 1/sin(angle) ulps on a sliver triangle, more than offset_ray covers
+        if (hit.kind != KIND_SPHERE) p -= (dot(ng, p) - dot(ng, surface_point(g, hit))) * ng;
+#endif
         real3 n = dot(ng, d) > R(0) ? -ng : ng;
         real3 v = -d;
         int m = material_of(g, hit);

@@ -278,6 +278,12 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
         v3 c = v3_make(hit.gx, hit.gy, hit.gz);
         realv inv_r = SPLAT(1) / select(SPLAT(1), hit.gw, is_sphere);
         v3 ng = v3_select(c, v3_scale(v3_sub(p, c), inv_r), is_sphere);
+#if BRASS_ROBUST
+        // Snap a plane's or triangle's hit onto its plane: o + t d carries t's rounding,
+        // 1/sin(angle) ulps on a sliver triangle, more than the ulp offset below covers
+        // (a sliver's coplanar neighbour then shadows it)
+        p = v3_sub(p, v3_scale(c, select(v3_dot(c, p) - hit.gw, SPLAT(0), is_sphere)));
+#endif
         rmask back = v3_dot(ng, d) > SPLAT(0);
         v3 n = v3_select(ng, v3_neg(ng), back);
         v3 v = v3_neg(d);
