@@ -21,7 +21,6 @@ a fresh OpenCL context and goes on with the next job.
 from __future__ import annotations
 
 import logging
-import math
 import os
 import signal
 import socket
@@ -88,7 +87,10 @@ class Worker:
         self.sweep_seconds = sweep_seconds
         self._renderer = renderer
         self._own_renderer = renderer is None
-        self._stop = threading.Event()
+        # Stopping is plain attributes (no locks): request_stop runs in signal handlers.
+        self._stop_event = None  # run_forever's ``stop``
+        self._stop_requested = False
+        self._stop_immediate = False
         self._stop_seen: float | None = None  # monotonic time the stop was first seen
         self._next_sweep = 0.0
 
@@ -111,14 +113,19 @@ class Worker:
 
     def request_stop(self, *, immediate: bool = False) -> None:
         """Stop claiming; the running job finishes within ``shutdown_grace`` (or, with
-        ``immediate``, at the next tile) or is released."""
-        if immediate:
-            self._stop_seen = -math.inf
-        self._stop.set()
+        ``immediate``, at the next tile) or is released. Safe in a signal handler."""
+        self._stop_immediate = self._stop_immediate or immediate
+        self._stop_requested = True
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop_requested or (self._stop_event is not None and self._stop_event.is_set())
 
     def _interrupt_now(self) -> bool:
-        if not self._stop.is_set():
+        if not self.stopping:
             return False
+        if self._stop_immediate:
+            return True
         now = time.monotonic()
         if self._stop_seen is None:
             self._stop_seen = now
@@ -231,12 +238,12 @@ class Worker:
         installed only when called in the main thread). Opens the device first: a
         worker without one raises RenderError before it takes any job."""
         if stop is not None:
-            self._stop = stop
+            self._stop_event = stop
         restore = self._install_signal_handlers()
         try:
             self.renderer  # noqa: B018 - fail fast without a device
             log.info("worker %s: ready", self.worker_id)
-            while not self._stop.is_set():
+            while not self.stopping:
                 try:
                     worked = self.run_once()
                 except SQLAlchemyError:
@@ -244,17 +251,23 @@ class Worker:
                     worked = False
                 if not worked:
                     self._maybe_sweep()
-                    self._stop.wait(self.poll_seconds)
+                    self._idle()
         finally:
             restore()
             log.info("worker %s: stopped", self.worker_id)
+
+    def _idle(self) -> None:
+        if self._stop_event is not None:
+            self._stop_event.wait(self.poll_seconds)
+        else:
+            time.sleep(self.poll_seconds)
 
     def _install_signal_handlers(self):
         if threading.current_thread() is not threading.main_thread():
             return lambda: None
 
         def handler(signum, _frame):
-            again = self._stop.is_set()
+            again = self.stopping
             log.info(
                 "worker %s: %s%s", self.worker_id, signal.Signals(signum).name,
                 ": releasing the running job" if again else ": finishing up",

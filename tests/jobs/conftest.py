@@ -67,3 +67,12 @@ def renderer():
     from kernels.render import Renderer
 
     return Renderer()
+
+
+@pytest.fixture(scope="session")
+def slow_scene(renderer) -> dict:
+    """A scene that takes about 2 s here at 8-row tiles (calibrated, so the tests that
+    interrupt a render keep working when the kernel gets faster)."""
+    from tests.jobs.helpers import calibrated_scene
+
+    return calibrated_scene(renderer, 2.0)

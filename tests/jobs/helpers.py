@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 
 from jobs.store import JobStore
@@ -62,6 +63,26 @@ def heavy_scene(width: int = 640, height: int = 480, spp: int = 16) -> dict:
         ],
         "render": {"samples_per_pixel": spp, "max_depth": 3, "shadows": True},
     }  # fmt: skip
+
+
+def calibrated_scene(renderer, seconds: float, tile_rows: int = 8) -> dict:
+    """A :func:`heavy_scene` sized to take about ``seconds`` on ``renderer`` at
+    ``tile_rows``-row tiles, whatever the kernel's speed this week: samples per pixel
+    (then resolution) scaled from a timed probe. At least 60 tiles."""
+    from kernels.scene import parse_scene
+
+    width, height, spp = 640, 480, 4
+    probe = parse_scene(heavy_scene(width, height, spp))
+    renderer.render(probe, tile_rows=tile_rows)  # build, first launch
+    took = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        renderer.render(probe, tile_rows=tile_rows)
+        took.append(time.perf_counter() - t0)
+    want = spp * seconds / max(min(took), 1e-3)  # samples per pixel at 640 x 480
+    k = min(16, max(1, math.ceil(math.sqrt(want))))
+    scale = math.sqrt(max(1.0, want / (k * k)))
+    return heavy_scene(round(width * scale), round(height * scale), k * k)
 
 
 class TileCounter:

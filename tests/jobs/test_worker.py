@@ -13,7 +13,7 @@ from jobs.store import JobStore
 from jobs.worker import Worker, sweep_images
 from kernels.image import read_image
 from kernels.render import RenderError
-from tests.jobs.helpers import TileCounter, heavy_scene, submit, tiny_scene, wait_for
+from tests.jobs.helpers import TileCounter, submit, tiny_scene, wait_for
 
 
 @pytest.fixture
@@ -28,6 +28,24 @@ def make_worker(store, images, renderer, **kw) -> Worker:
     kw.setdefault("poll_seconds", 0.05)
     kw.setdefault("worker_id", "w-test")
     return Worker(store, images, renderer=renderer, **kw)
+
+
+@pytest.fixture
+def background():
+    """Start a worker method in a thread; stopped and joined at teardown, so that a
+    failing test never leaves a thread rendering on the shared OpenCL queue."""
+    started: list[tuple[Worker, threading.Thread]] = []
+
+    def start(worker: Worker, method: str = "run_once", *args) -> threading.Thread:
+        thread = threading.Thread(target=getattr(worker, method), args=args, daemon=True)
+        thread.start()
+        started.append((worker, thread))
+        return thread
+
+    yield start
+    for worker, thread in started:
+        worker.request_stop(immediate=True)
+        thread.join(60)
 
 
 def test_run_once_renders_and_stores_the_image(live_store, images, renderer):
@@ -60,38 +78,32 @@ def test_cancelled_queued_job_never_runs(live_store, images, renderer):
     assert live_store.get(other.id).status is JobStatus.SUCCEEDED
 
 
-def test_cancel_running_job_stops_within_a_tile(live_store, images, renderer):
-    job = submit(live_store, heavy_scene())
+def test_cancel_running_job_stops_within_a_tile(
+    live_store, images, renderer, background, slow_scene
+):
+    job = submit(live_store, slow_scene)
     counter = TileCounter(renderer)
-    worker = make_worker(live_store, images, counter, tile_rows=8)
-    thread = threading.Thread(target=worker.run_once)
-    thread.start()
-    try:
-        wait_for(lambda: len(counter.tiles) >= 3)
-        live_store.cancel(job.id)
-        at_cancel = len(counter.tiles)
-    finally:
-        thread.join(60)
+    thread = background(make_worker(live_store, images, counter, tile_rows=8))
+    wait_for(lambda: len(counter.tiles) >= 3)
+    live_store.cancel(job.id)
+    at_cancel = len(counter.tiles)
+    thread.join(60)
     assert not thread.is_alive()
     assert len(counter.tiles) - at_cancel <= 1  # at most the tile in flight
-    assert len(counter.tiles) < 480 // 8
+    assert len(counter.tiles) < slow_scene["camera"]["height"] // 8
     final = live_store.get(job.id)
     assert final.status is JobStatus.CANCELLED and final.image_key is None
     assert list(images.keys()) == []
     assert [c.outcome for c in live_store.claims(job.id)] == ["cancelled"]
 
 
-def test_progress_is_reported_while_rendering(live_store, images, renderer):
-    job = submit(live_store, heavy_scene())
-    counter = TileCounter(renderer)
-    worker = make_worker(live_store, images, counter, tile_rows=8, heartbeat_seconds=0.05)
-    thread = threading.Thread(target=worker.run_once)
-    thread.start()
-    try:
-        seen = wait_for(lambda: 0 < live_store.get(job.id).progress < 1 and live_store.get(job.id))
-        assert seen.status is JobStatus.RUNNING
-    finally:
-        thread.join(60)
+def test_progress_is_reported_while_rendering(live_store, images, renderer, background, slow_scene):
+    job = submit(live_store, slow_scene)
+    worker = make_worker(live_store, images, renderer, tile_rows=8, heartbeat_seconds=0.05)
+    thread = background(worker)
+    seen = wait_for(lambda: 0 < (j := live_store.get(job.id)).progress < 1 and j)
+    assert seen.status is JobStatus.RUNNING
+    thread.join(60)
     assert live_store.get(job.id).status is JobStatus.SUCCEEDED
 
 
@@ -148,13 +160,14 @@ def test_a_job_taken_up_meanwhile_keeps_the_other_attempts_result(
     assert list(images.keys()) == []
 
 
-def test_stop_lets_the_running_job_finish_within_the_grace(live_store, images, renderer):
-    job = submit(live_store, heavy_scene(320, 240))
+def test_stop_lets_the_running_job_finish_within_the_grace(
+    live_store, images, renderer, background, slow_scene
+):
+    job = submit(live_store, slow_scene)
     counter = TileCounter(renderer)
     worker = make_worker(live_store, images, counter, tile_rows=8, shutdown_grace=60)
     stop = threading.Event()
-    thread = threading.Thread(target=worker.run_forever, args=(stop,))
-    thread.start()
+    thread = background(worker, "run_forever", stop)
     wait_for(lambda: len(counter.tiles) >= 2)
     submit(live_store)  # queued behind: must not be claimed after the stop
     stop.set()
@@ -164,13 +177,12 @@ def test_stop_lets_the_running_job_finish_within_the_grace(live_store, images, r
     assert live_store.queue_depth() == 1
 
 
-def test_stop_past_the_grace_releases_the_job(live_store, images, renderer):
-    job = submit(live_store, heavy_scene(), max_attempts=1)
+def test_stop_past_the_grace_releases_the_job(live_store, images, renderer, background, slow_scene):
+    job = submit(live_store, slow_scene, max_attempts=1)
     counter = TileCounter(renderer)
     worker = make_worker(live_store, images, counter, tile_rows=8, shutdown_grace=0)
     stop = threading.Event()
-    thread = threading.Thread(target=worker.run_forever, args=(stop,))
-    thread.start()
+    thread = background(worker, "run_forever", stop)
     wait_for(lambda: len(counter.tiles) >= 2)
     stop.set()
     at_stop = len(counter.tiles)
@@ -185,18 +197,22 @@ def test_stop_past_the_grace_releases_the_job(live_store, images, renderer):
     assert live_store.get(job.id).status is JobStatus.SUCCEEDED
 
 
-def test_request_stop_immediate_releases_at_the_next_tile(live_store, images, renderer):
-    job = submit(live_store, heavy_scene())
+def test_request_stop_immediate_releases_at_the_next_tile(
+    live_store, images, renderer, background, slow_scene
+):
+    job = submit(live_store, slow_scene)
     counter = TileCounter(renderer)
     worker = make_worker(live_store, images, counter, tile_rows=8, shutdown_grace=600)
-    thread = threading.Thread(target=worker.run_forever)
-    thread.start()
+    thread = background(worker, "run_forever")
     wait_for(lambda: len(counter.tiles) >= 2)
     worker.request_stop()
-    time.sleep(0.1)
-    assert thread.is_alive()  # within the grace: still rendering
+    at_stop = len(counter.tiles)
+    wait_for(lambda: len(counter.tiles) >= at_stop + 2)  # within the grace: renders on
+    assert live_store.get(job.id).status is JobStatus.RUNNING
     worker.request_stop(immediate=True)  # a second SIGTERM
+    at_second = len(counter.tiles)
     thread.join(60)
+    assert len(counter.tiles) - at_second <= 1
     assert live_store.get(job.id).status is JobStatus.QUEUED
 
 
