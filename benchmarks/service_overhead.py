@@ -137,7 +137,7 @@ def main() -> int:
     parser.add_argument(
         "--poll-seconds",
         type=float,
-        default=0.5,
+        default=0.1,
         help="the workers' idle poll (BRASS_POLL_SECONDS)",
     )
     parser.add_argument(

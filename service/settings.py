@@ -58,7 +58,7 @@ class Settings(BaseSettings):
         "job is failed; set on each job when it is submitted",
     )
     poll_seconds: Annotated[float, Field(gt=0)] = Field(
-        0.5, description="how often an idle worker looks for a queued job"
+        0.1, description="how often an idle worker looks for a queued job"
     )
     device: str | None = Field(
         None, description="OpenCL device name substring; default: the best CPU device"
