@@ -236,31 +236,42 @@ class Worker:
     def run_forever(self, stop: threading.Event | None = None) -> None:
         """Process jobs until ``stop`` is set or SIGTERM/SIGINT arrives (handlers are
         installed only when called in the main thread). Opens the device first: a
-        worker without one raises RenderError before it takes any job."""
+        worker without one raises (``DeviceNotFound``, ``RenderError``) before it
+        takes any job. Later errors outside a render are logged and retried with
+        backoff."""
         if stop is not None:
             self._stop_event = stop
         restore = self._install_signal_handlers()
         try:
             self.renderer  # noqa: B018 - fail fast without a device
             log.info("worker %s: ready", self.worker_id)
+            errors = 0
             while not self.stopping:
                 try:
                     worked = self.run_once()
-                except SQLAlchemyError:
-                    log.exception("worker %s: job store error", self.worker_id)
-                    worked = False
+                    errors = 0
+                except Exception:
+                    # The store is unreachable, the device cannot be reopened, ...:
+                    # a job in hand is not lost (its lease runs out); back off, retry.
+                    errors += 1
+                    log.exception("worker %s: error outside a render", self.worker_id)
+                    self._idle(min(30.0, self.poll_seconds * 2**errors))
+                    continue
                 if not worked:
                     self._maybe_sweep()
-                    self._idle()
+                    self._idle(self.poll_seconds)
         finally:
             restore()
             log.info("worker %s: stopped", self.worker_id)
 
-    def _idle(self) -> None:
-        if self._stop_event is not None:
-            self._stop_event.wait(self.poll_seconds)
-        else:
-            time.sleep(self.poll_seconds)
+    def _idle(self, seconds: float) -> None:
+        """Sleep ``seconds``, waking within 0.1 s of a stop (a signal only sets a flag)."""
+        deadline = time.monotonic() + seconds
+        while not self.stopping and (left := deadline - time.monotonic()) > 0:
+            if self._stop_event is not None:
+                self._stop_event.wait(min(left, 0.1))
+            else:
+                time.sleep(min(left, 0.1))
 
     def _install_signal_handlers(self):
         if threading.current_thread() is not threading.main_thread():

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from sqlalchemy.exc import OperationalError
 
 from jobs.models import JobStatus
 from jobs.store import JobStore
@@ -230,3 +231,36 @@ def test_sweep_expires_old_images_and_orphans(live_store, images, renderer):
     for job in (kept, old):
         j = live_store.get(job.id)
         assert j.expired and not images.exists(j.image_key)
+
+
+def test_a_worker_without_its_device_takes_no_job(live_store, images):
+    job = submit(live_store)
+    worker = Worker(live_store, images, device="no-such-device-anywhere", poll_seconds=0.05)
+    with pytest.raises(Exception, match="no-such-device-anywhere"):
+        worker.run_forever(threading.Event())
+    assert live_store.get(job.id).status is JobStatus.QUEUED
+    assert live_store.claims() == []
+
+
+def test_the_loop_survives_errors_outside_a_render(
+    live_store, images, renderer, background, monkeypatch
+):
+    real_claim, calls = live_store.claim, []
+
+    def flaky_claim(*args, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise OperationalError("SELECT", {}, Exception("database is locked"))
+        return real_claim(*args, **kw)
+
+    monkeypatch.setattr(live_store, "claim", flaky_claim)
+    job = submit(live_store)
+    stop = threading.Event()
+    thread = background(
+        make_worker(live_store, images, renderer, poll_seconds=0.02), "run_forever", stop
+    )
+    wait_for(lambda: live_store.get(job.id).status is JobStatus.SUCCEEDED)
+    assert thread.is_alive() and len(calls) >= 2
+    stop.set()
+    thread.join(10)
+    assert not thread.is_alive()
