@@ -436,6 +436,7 @@ def plot(objects: list[dict], resolution: list[dict], path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.8))
     n = [r["n"] for r in objects]
@@ -449,11 +450,11 @@ def plot(objects: list[dict], resolution: list[dict], path: Path) -> Path:
     if objects:
         k0 = objects[0]["kernel"]
         a.plot(n, [k0 * x for x in n], color="0.7", lw=1, label="linear in n (from n = 1)")
-    a.set(xscale="log", yscale="log", xlabel="spheres (many_spheres, shadows)",
-          ylabel="seconds", ylim=(min(r["bvh"] for r in objects) / 2 if objects else None,
-                                  max(r["render"] for r in objects) * 4 if objects else None),
-          title=f"Time against objects, {objects[0]['width']}×{objects[0]['height']}, 1 spp"
-          if objects else "")  # fmt: skip
+    values = [r[k] for r in objects for k in ("render", "kernel", "bvh", "pov_trace") if r[k]]
+    a.set(xscale="log", yscale="log", xlabel="spheres (many_spheres, shadows)", ylabel="seconds")
+    if values:
+        a.set_ylim(min(values) / 2, max(values) * 3)
+        a.set_title(f"Time against objects, {objects[0]['width']}×{objects[0]['height']}, 1 spp")
     a.grid(True, which="both", alpha=0.3)
     a.legend(fontsize=8)
     for scene, colour in (("brass sphere", "C1"), ("100 spheres + shadows", "C0")):
@@ -469,6 +470,10 @@ def plot(objects: list[dict], resolution: list[dict], path: Path) -> Path:
         b.plot(mp, [rows[0]["kernel"] * m / mp[0] for m in mp], color="0.7", lw=1)
     b.set(xscale="log", yscale="log", xlabel="Mpixel (16:9)", ylabel="seconds",
           title="Time against resolution, 1 spp (grey: linear)")  # fmt: skip
+    if resolution:
+        ticks = sorted({r["mpixel"] for r in resolution})
+        b.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        b.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     b.grid(True, which="both", alpha=0.3)
     b.legend(fontsize=8)
     fig.tight_layout()
@@ -536,6 +541,9 @@ def machine_line(renderer: Renderer) -> str:
 
 
 def git_commit() -> str:
+    """HEAD's short hash (or $BRASS_BENCH_COMMIT, for a run from an exported tree)."""
+    if label := os.environ.get("BRASS_BENCH_COMMIT"):
+        return label
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True,
                              capture_output=True, check=True).stdout.strip()  # fmt: skip
@@ -594,7 +602,9 @@ def run(args) -> None:
     print()
     print("\n".join(head_table(heads)))
     for h in heads:
-        print(f"\n{h.name}: kernel variant `{h.kernel_desc}`")
+        spread = " / ".join(fmt_s(f(h.kernel)) for f in (min, median, max))
+        print(f"\n{h.name}: kernel variant `{h.kernel_desc}`; Brass kernel min / median / max "
+              f"over the rounds {spread}")  # fmt: skip
         for note in h.notes:
             print(f"- {note}")
     print()
@@ -608,13 +618,13 @@ def run(args) -> None:
 
     log("scaling: objects")
     counts = COUNTS[:4] if quick else COUNTS
-    objects = scaling_objects(renderer, counts, width, height, runs=1 if quick else 3,
+    objects = scaling_objects(renderer, counts, width, height, runs=1 if quick else 5,
                               use_pov=use_pov, log=log)  # fmt: skip
     log("scaling: resolution")
     mpixels = (0.05, 0.1, 0.2) if quick else MPIXELS
-    resolution = scaling_resolution(renderer, mpixels, runs=1 if quick else 3, use_pov=use_pov,
+    resolution = scaling_resolution(renderer, mpixels, runs=1 if quick else 5, use_pov=use_pov,
                                     log=log)  # fmt: skip
-    runs_note = "1 run" if quick else "median of 3 runs after a warm-up"
+    runs_note = "1 run" if quick else "median of 5 runs after a warm-up"
     print(f"### Scaling with objects, {width}×{height}, 1 spp, shadows ({runs_note}; "
           "POV-Ray once per point)")  # fmt: skip
     print()
