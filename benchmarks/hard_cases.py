@@ -569,8 +569,10 @@ CASES: dict[str, HardCase] = {
         ),
         HardCase(
             "thin triangles 1e5",
-            "160 slivers (1:80) and 40 needles (0.1°), 10⁴ from the origin",
-            "vertices rounded to 10⁻³ at 10⁴: cracks between slivers, NaN normals",
+            "160 slivers (1:80), 40 needles (0.1°), 30 needles 10⁻⁹ wide, 10⁵ from the origin",
+            "vertices rounded to 4·10⁻³ at 10⁵: cracks between slivers; t on a sliver is"
+            " 1/sin(angle) ulps off its plane (self-shadowing); 10⁻⁹ needles are degenerate"
+            " in float32 (NaN normals)",
             thin_triangles(1e5),
             naive_fails={"hit_miss": 0.001, "beyond": 0.005},
         ),
@@ -578,7 +580,7 @@ CASES: dict[str, HardCase] = {
             "telephoto 1e4",
             "the telephoto scene from 10⁴ away",
             "hit points 10⁴ from the camera are 10⁻³ off in float32; an offset of"
-            " 256 ulps (Wächter–Binder) is 0.25 there",
+            " 256 ulps (Wächter–Binder's) is 0.25 there, 16 ulps 0.016",
             telephoto(1e4),
             naive_fails={"beyond": 0.2},
         ),
