@@ -348,47 +348,58 @@ def phases_table(results: list[HeadToHead]) -> list[str]:
 # Scaling
 
 
-def _point(renderer: Renderer, scene: Scene, runs: int, use_pov: bool) -> dict:
-    renderer.render(scene)  # first launch at this size / variant
-    stats = []
-    pov = None
+def _points(renderer: Renderer, scenes: list[Scene], runs: int, use_pov: bool, log) -> list[dict]:
+    """Median timings of each scene, the scenes taken round-robin.
+
+    Each run renders every scene once, in turn, so that a burst of load from
+    other processes lands on all points of a curve alike rather than bending
+    it at one point.  POV-Ray traces each scene once, in the first round,
+    right after Brass's render of it.
+    """
+    for scene in scenes:
+        renderer.render(scene)  # first launch at this size / variant
+    stats: list[list[dict]] = [[] for _ in scenes]
+    povs: list = [None] * len(scenes)
     for r in range(runs):
-        stats.append(renderer.render(scene).stats)
-        if use_pov and r == 0:
-            pov = povray.render(scene)  # alternated with Brass's runs
-    return {
-        "render": median([s["render_seconds"] for s in stats]),
-        "kernel": median([s["kernel_seconds"] for s in stats]),
-        "bvh": median([s["bvh_seconds"] for s in stats]),
-        "pov_trace": pov.trace_seconds if pov else None,
-        "pov_setup": pov.parse_seconds + pov.bounding_seconds if pov else None,
-    }
+        for i, scene in enumerate(scenes):
+            stats[i].append(renderer.render(scene).stats)
+            if use_pov and r == 0:
+                povs[i] = povray.render(scene)
+        log(f"  round {r + 1}/{runs}: kernel "
+            + ", ".join(fmt_s(st[-1]["kernel_seconds"]) for st in stats))  # fmt: skip
+    return [
+        {
+            "render": median([s["render_seconds"] for s in st]),
+            "kernel": median([s["kernel_seconds"] for s in st]),
+            "bvh": median([s["bvh_seconds"] for s in st]),
+            "pov_trace": pov.trace_seconds if pov else None,
+            "pov_setup": pov.parse_seconds + pov.bounding_seconds if pov else None,
+        }
+        for st, pov in zip(stats, povs, strict=True)
+    ]
 
 
 def scaling_objects(renderer: Renderer, counts=COUNTS, width=1920, height=1080, *, runs=3,
                     use_pov=False, log=print) -> list[dict]:  # fmt: skip
     """Time against sphere count: ``many_spheres(n)`` with shadows."""
-    rows = []
-    for n in counts:
-        scene = many_spheres(n, width, height, shadows=True)
-        rows.append({"n": n, "width": width, "height": height,
-                     **_point(renderer, scene, runs, use_pov)})  # fmt: skip
-        log(f"  {n} spheres: kernel {fmt_s(rows[-1]['kernel'])}")
-    return rows
+    scenes = [many_spheres(n, width, height, shadows=True) for n in counts]
+    points = _points(renderer, scenes, runs, use_pov, log)
+    return [{"n": n, "width": width, "height": height, **pt}
+            for n, pt in zip(counts, points, strict=True)]  # fmt: skip
 
 
 def scaling_resolution(renderer: Renderer, mpixels=MPIXELS, *, runs=3, use_pov=False,
                        log=print) -> list[dict]:  # fmt: skip
     """Time against pixel count for the brass sphere and 100 spheres + shadows."""
-    rows = []
+    rows, scenes = [], []
     for label, make in (("brass sphere", brass_sphere),
                         ("100 spheres + shadows", lambda w, h: many_spheres(100, w, h))):  # fmt: skip
         for mp in mpixels:
             w, h = size_for(mp)
-            rows.append({"scene": label, "mpixel": mp, "width": w, "height": h,
-                         **_point(renderer, make(w, h), runs, use_pov)})  # fmt: skip
-            log(f"  {label} {w}x{h}: kernel {fmt_s(rows[-1]['kernel'])}")
-    return rows
+            rows.append({"scene": label, "mpixel": mp, "width": w, "height": h})
+            scenes.append(make(w, h))
+    points = _points(renderer, scenes, runs, use_pov, log)
+    return [{**row, **pt} for row, pt in zip(rows, points, strict=True)]
 
 
 def objects_table(rows: list[dict]) -> list[str]:
@@ -565,14 +576,17 @@ def run(args) -> None:
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     t_start = time.perf_counter()
 
-    print(f"Machine: {machine_line(renderer)}; commit {git_commit()}.")
+    print(f"Machine: {machine_line(renderer)}; commit {git_commit()}; load average before the "
+          f"run {os.getloadavg()[0]:.1f}.")  # fmt: skip
     peers = []
     if use_pov:
         peers.append(f"{povray.version()}, 2 threads")
     else:
-        peers.append("POV-Ray: not installed (bash benchmarks/peers/install.sh)")
+        peers.append("POV-Ray: " + ("skipped (--no-peers)" if args.no_peers else
+                                    "not installed (bash benchmarks/peers/install.sh)"))  # fmt: skip
     if not use_mitsuba:
-        peers.append("Mitsuba: not installed (bash benchmarks/peers/install.sh)")
+        peers.append("Mitsuba: " + ("skipped (--no-peers)" if args.no_peers else
+                                    "not installed (bash benchmarks/peers/install.sh)"))  # fmt: skip
     print()
 
     log("head to head")
@@ -625,12 +639,13 @@ def run(args) -> None:
     resolution = scaling_resolution(renderer, mpixels, runs=1 if quick else 5, use_pov=use_pov,
                                     log=log)  # fmt: skip
     runs_note = "1 run" if quick else "median of 5 runs after a warm-up"
-    print(f"### Scaling with objects, {width}×{height}, 1 spp, shadows ({runs_note}; "
-          "POV-Ray once per point)")  # fmt: skip
+    print(f"### Scaling with objects, {width}×{height}, 1 spp, shadows ({runs_note}, "
+          "the points taken round-robin; POV-Ray once per point)")  # fmt: skip
     print()
     print("\n".join(objects_table(objects)))
     print()
-    print(f"### Scaling with resolution ({runs_note}; POV-Ray once per point)")
+    print(f"### Scaling with resolution ({runs_note}, the points taken round-robin; "
+          "POV-Ray once per point)")  # fmt: skip
     print()
     print("\n".join(resolution_table(resolution)))
     print()
@@ -643,18 +658,54 @@ def run(args) -> None:
     print()
     print("\n".join(targets(heads, objects)))
     print()
-    print(f"(whole benchmark: {time.perf_counter() - t_start:.0f} s)")
+    print(f"(whole benchmark: {time.perf_counter() - t_start:.0f} s; load average after it "
+          f"{os.getloadavg()[0]:.1f})")  # fmt: skip
+
+
+PREAMBLE = """\
+## Speed against peers, and scaling (speed issue)
+
+```sh
+bash benchmarks/peers/install.sh    # optional extras: POV-Ray 3.7 (Debian), Mitsuba 3 (own venv)
+python -m benchmarks.speed --docs   # about 2.5 minutes; --quick for a smoke run
+```
+
+How the peers' scenes are made equivalent (details in `benchmarks/peers/povray.py` and
+`benchmarks/peers/mitsuba.py`):
+
+- **POV-Ray** renders the same scene: z negated (POV-Ray is left-handed), `angle` = the
+  horizontal field of view `2 atan(tan(fov_y/2)·aspect)`, one ray per pixel centre (`-A`),
+  point lights without falloff, pigment K_d with `diffuse 1`, `ambient` K_a/K_d,
+  `phong` (R·V)^shininess. Two differences remain: POV-Ray's highlight takes the light's
+  colour, so a coloured K_s becomes its mean (brass: white 0.91 for (0.99, 0.94, 0.81));
+  and with shadows off the objects are `no_shadow` (POV-Ray's `shadowless` lights make no
+  highlights). Output is linear (`File_Gamma=1.0`). Its pictures match Brass's to 1/255
+  except the highlight's blue channel, pewter's coloured floor highlight and shadow edges.
+- **Mitsuba 3** (`llvm_ad_rgb`, Debian's LLVM 19: Dr.Jit cannot compile with LLVM 15) is a
+  physically based renderer: the nearest scene is a `diffuse` (or `roughplastic`) sphere
+  under a `point` emitter with the `direct` integrator, one emitter sample, 1 spp from the
+  `independent` sampler. It has no ambient term, its light falls off with 1/d², and it
+  always traces a shadow ray (Brass's brass sphere has shadows off).
+- **numpy** is `kernels.reference.render_reference`, float64, run once.
+
+Ratios are the peer's time over its Brass counterpart: in-process times over the Brass
+kernel (`stats['kernel_seconds']`), whole processes over a whole `brass render` process
+(`python -m service.cli render`, the running interpreter, not a pyenv shim, which adds
+about 1 s). `render_seconds` adds program lookup, scene packing and the BVH build to the
+kernel.
+"""
 
 
 def write_docs(text: str, command: str) -> None:
     date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     body = (
-        f"{START}\n"
+        f"{START}\n{PREAMBLE}\n"
         f"Command: `{command}`, run {date}.\n\n"
-        "The machine is shared: other people's tests and builds ran during this run, so single\n"
-        "numbers move by ±15 % or more between runs; the ratios within one table (each peer\n"
-        "alternating with Brass in the same rounds) are what to read. The lead may rerun it\n"
-        "after kernel tuning (`python -m benchmarks.speed --docs` rewrites this section).\n\n"
+        "The machine is shared: other people's tests and builds ran during this run (see the\n"
+        "load averages, on 2 cores), so single numbers move by ±15 % or more between runs;\n"
+        "the ratios within one table (each peer alternating with Brass in the same rounds)\n"
+        "are what to read. The lead may rerun it after kernel tuning\n"
+        "(`python -m benchmarks.speed --docs` rewrites this section).\n\n"
         f"{text.rstrip()}\n"
         f"{END}"
     )
