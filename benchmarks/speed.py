@@ -372,6 +372,8 @@ def _points(renderer: Renderer, scenes: list[Scene], runs: int, use_pov: bool, l
             "render": median([s["render_seconds"] for s in st]),
             "kernel": median([s["kernel_seconds"] for s in st]),
             "bvh": median([s["bvh_seconds"] for s in st]),
+            "render_min": min(s["render_seconds"] for s in st),
+            "kernel_min": min(s["kernel_seconds"] for s in st),
             "pov_trace": pov.trace_seconds if pov else None,
             "pov_setup": pov.parse_seconds + pov.bounding_seconds if pov else None,
         }
@@ -405,13 +407,14 @@ def scaling_resolution(renderer: Renderer, mpixels=MPIXELS, *, runs=3, use_pov=F
 def objects_table(rows: list[dict]) -> list[str]:
     base = rows[0]["kernel"] if rows else None
     lines = [
-        "| spheres | `render_seconds` | `kernel_seconds` | `bvh_seconds` | kernel ÷ kernel(1) "
-        "| POV-Ray tracing | POV-Ray parse + bounding |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "| spheres | `render_seconds` | `kernel_seconds` | kernel, minimum | `bvh_seconds` "
+        "| kernel ÷ kernel(1) | POV-Ray tracing | POV-Ray parse + bounding |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['n']:,} | {fmt_s(r['render'])} | {fmt_s(r['kernel'])} | {fmt_s(r['bvh'])} | "
+            f"| {r['n']:,} | {fmt_s(r['render'])} | {fmt_s(r['kernel'])} | "
+            f"{fmt_s(r.get('kernel_min'))} | {fmt_s(r['bvh'])} | "
             f"{fmt_ratio(ratio(r['kernel'], base))} | {fmt_s(r['pov_trace'])} | "
             f"{fmt_s(r['pov_setup'])} |"
         )
@@ -499,40 +502,55 @@ def plot(objects: list[dict], resolution: list[dict], path: Path) -> Path:
 
 
 def targets(heads: list[HeadToHead], objects: list[dict]) -> list[str]:
-    by_name = {h.name: h for h in heads}
-    lines = ["| target | reached | |", "|---|---|---|"]
+    """PASS / MISS per target, judged on the medians and, beside, on the minima.
 
-    def check(label, value, ok, shown):
-        verdict = "—" if value is None else ("PASS" if ok else "MISS")
-        lines.append(f"| {label} | {shown} | **{verdict}** |")
+    On a shared machine the minimum is the run least disturbed by others; the
+    median is what a user would typically see while others are busy.
+    """
+    by_name = {h.name: h for h in heads}
+    lines = ["| target | median | | minimum | |", "|---|---|---|---|---|"]
+
+    def check(label, med, best, limit, shown):
+        cells = []
+        for value in (med, best):
+            verdict = "—" if value is None else ("PASS" if value <= limit else "MISS")
+            cells += [shown(value) if value is not None else "—", f"**{verdict}**"]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+    def mn(xs):
+        xs = [x for x in xs if x is not None]
+        return min(xs) if xs else None
 
     sphere = by_name.get("brass sphere")
     many = by_name.get("100 spheres + shadows")
     if sphere:
-        k = median(sphere.kernel)
-        check(f"brass sphere kernel ≤ {TARGET_SPHERE_KERNEL * 1e3:.0f} ms", k,
-              k is not None and k <= TARGET_SPHERE_KERNEL, fmt_s(k))  # fmt: skip
-        r = ratio(median(sphere.process), median(sphere.pov_wall))
+        check(f"brass sphere kernel ≤ {TARGET_SPHERE_KERNEL * 1e3:.0f} ms", median(sphere.kernel),
+              mn(sphere.kernel), TARGET_SPHERE_KERNEL, fmt_s)  # fmt: skip
+        med = (median(sphere.process), median(sphere.pov_wall))
+        best = (mn(sphere.process), mn(sphere.pov_wall))
+        shown = {ratio(*med): med, ratio(*best): best}
         check(f"brass sphere: `brass render` whole process ≤ {TARGET_PROCESS_VS_POV}× POV-Ray's",
-              r, r is not None and r <= TARGET_PROCESS_VS_POV,
-              f"{r:.2f}× ({fmt_s(median(sphere.process))} vs {fmt_s(median(sphere.pov_wall))})"
-              if r is not None else "no POV-Ray")  # fmt: skip
+              ratio(*med), ratio(*best), TARGET_PROCESS_VS_POV,
+              lambda r: f"{r:.2f}× ({fmt_s(shown[r][0])} vs {fmt_s(shown[r][1])})")  # fmt: skip
     if many:
-        k = median(many.kernel)
-        check(f"100 spheres + shadows kernel ≤ {TARGET_SPHERES_KERNEL * 1e3:.0f} ms", k,
-              k is not None and k <= TARGET_SPHERES_KERNEL, fmt_s(k))  # fmt: skip
+        check(f"100 spheres + shadows kernel ≤ {TARGET_SPHERES_KERNEL * 1e3:.0f} ms",
+              median(many.kernel), mn(many.kernel), TARGET_SPHERES_KERNEL, fmt_s)  # fmt: skip
     by_n = {r["n"]: r for r in objects}
     if 100 in by_n and 10_000 in by_n:
-        r = ratio(by_n[10_000]["kernel"], by_n[100]["kernel"])
-        rr = ratio(by_n[10_000]["render"], by_n[100]["render"])
+        a, b = by_n[10_000], by_n[100]
         check(f"10 000 spheres kernel ≤ {TARGET_10K_VS_100:.0f}× 100 spheres' "
-              f"({objects[0]['width']}×{objects[0]['height']})", r, r <= TARGET_10K_VS_100,
-              f"{r:.2f}× (`render_seconds`: {rr:.2f}×)")  # fmt: skip
+              f"({objects[0]['width']}×{objects[0]['height']})",
+              ratio(a["kernel"], b["kernel"]), ratio(a.get("kernel_min"), b.get("kernel_min")),
+              TARGET_10K_VS_100, lambda r: f"{r:.2f}×")  # fmt: skip
+        check(f"… the same with `render_seconds` (BVH build included, ≤ {TARGET_10K_VS_100:.0f}×)",
+              ratio(a["render"], b["render"]), ratio(a.get("render_min"), b.get("render_min")),
+              TARGET_10K_VS_100, lambda r: f"{r:.2f}×")  # fmt: skip
     big = [r for r in objects if r["n"] >= 100]
     slope = loglog_slope([r["n"] for r in big], [r["kernel"] for r in big])
+    slope_min = loglog_slope([r["n"] for r in big], [r.get("kernel_min") for r in big])
     if slope is not None:
-        check("object curve sub-linear: log-log slope of the kernel time, n ≥ 100, < 1", slope,
-              slope < 1, f"slope {slope:.2f}")  # fmt: skip
+        check("object curve sub-linear: log-log slope of the kernel time over n ≥ 100 below 1",
+              slope, slope_min, 0.999, lambda x: f"slope {x:.2f}")  # fmt: skip
     return lines
 
 
@@ -722,7 +740,7 @@ def write_docs(text: str, command: str) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smoke run: small images, one round")
-    ap.add_argument("--runs", type=int, default=5, help="rounds of the head-to-head (≥ 5)")
+    ap.add_argument("--runs", type=int, default=7, help="rounds of the head-to-head (≥ 5)")
     ap.add_argument("--no-peers", action="store_true", help="Brass only")
     ap.add_argument("--no-numpy", action="store_true", help="skip the float64 reference")
     ap.add_argument("--images", type=Path, help="write each renderer's picture here")

@@ -43,7 +43,10 @@ def test_targets_and_sizes():
     objects = [{"n": n, "kernel": 0.01 * n**0.2, "render": 0.02 * n**0.2, "width": 64,
                 "height": 36} for n in (1, 100, 10_000)]  # fmt: skip
     lines = "\n".join(speed.targets([head], objects))
-    assert "brass sphere kernel ≤ 12 ms | 10.0 ms | **PASS**" in lines
+    assert "brass sphere kernel ≤ 12 ms | 10.0 ms | **PASS** | 10.0 ms | **PASS** |" in lines
     assert "0.20× (200 ms vs 1.00 s) | **PASS**" in lines
-    assert "2.51× (`render_seconds`: 2.51×) | **PASS**" in lines
+    assert "| 2.51× | **PASS** | — | **—** |" in lines  # no minima given
     assert "slope 0.20 | **PASS**" in lines
+    head.kernel = [0.013, 0.011, 0.020]
+    lines = "\n".join(speed.targets([head], objects))
+    assert "| 13.0 ms | **MISS** | 11.0 ms | **PASS** |" in lines
