@@ -27,14 +27,17 @@ stores (a highlight at 5.0 against 4.9 is the same white).
 A pixel is *excluded* (not counted) when its 3 x 3 neighbourhood holds more
 than one *path signature* in the reference.  The signature of a pixel is what
 its pixel-centre ray meets in the float64 reference, bounce by bounce up to
-``max_depth``: the primitive hit (or the miss) and, for every light, whether
+``max_depth``: the surface hit (a primitive; the coplanar faces of one mesh
+count as one surface) or the miss and, for every light, whether
 that light adds to the colour there (N·L > 0 and, with shadows, unoccluded).
 So silhouettes, shadow edges, terminators (Phong's specular term jumps there)
 and the silhouettes and shadow edges seen in mirrors are excluded, where one
 float32 ulp can decide a ray; everything inside a region that the reference
 says is smooth counts, so self-shadowing ("acne"), a wrong highlight or a
 lost reflection is counted wherever it happens.  The mask comes from the
-reference alone, never from the image being judged.
+reference alone, never from the image being judged (it reuses the
+reference's own geometry helpers, so that it decides every ray as the
+reference does).
 """
 
 from __future__ import annotations
@@ -98,8 +101,6 @@ class HardCase:
     """The scene wants an odd width and height (a pixel centre on the optical axis)."""
     judge_build: object = None
     """The scene the reference renders instead, where it differs (see ``coincident``)."""
-    limit: bool = False
-    """Beyond float32: the robust fp32 bound is reported, not asserted; fp64 must pass."""
 
 
 # ---------------------------------------------------------------------------

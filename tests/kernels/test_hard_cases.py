@@ -8,7 +8,9 @@ Small images (64 x 48) so that the suite runs in CI.  Bounds, per variant:
   signature: silhouettes, shadow edges, terminators, and those seen in
   mirrors; see the module docstring of benchmarks/hard_cases.py); hit/miss
   wrong on at most the case's ``hit_miss_bound`` (0.1 % unless stated) of
-  all pixels.  The plain one-pixel kernel is held to the same.
+  all pixels.  The plain one-pixel kernel is held to the same, and so is the
+  robust build with -cl-fast-relaxed-math (hit/miss not measured there), so
+  that switching fast-math on stays guarded.
 * robust fp64: no NaN; no counted pixel beyond 2/255 and a max error on the
   counted pixels of ``FP64_MAX``; hit/miss wrong on no pixel.
 * naive fp32: not held to any bound, but it must fail where the literature
@@ -50,14 +52,15 @@ def run(renderer, accuracy_report, name: str, variant: str):
     return scene, result, m
 
 
-@pytest.mark.parametrize("variant", ["robust fp32", "plain fp32"])
+@pytest.mark.parametrize("variant", ["robust fp32", "plain fp32", "fast-math fp32"])
 @pytest.mark.parametrize("name", list(CASES))
 def test_robust_fp32_within_bounds(renderer, accuracy_report, name, variant):
     case = CASES[name]
     _, _, m = run(renderer, accuracy_report, name, variant)
     assert m.nans == 0
     assert m.beyond <= BEYOND_BOUND, f"{m.beyond:.3%} of counted pixels beyond 2/255"
-    assert m.hit_miss <= case.hit_miss_bound, f"hit/miss wrong on {m.hit_miss:.3%}"
+    if variant != "fast-math fp32":  # primary_hits has no fast-math build
+        assert m.hit_miss <= case.hit_miss_bound, f"hit/miss wrong on {m.hit_miss:.3%}"
 
 
 @pytest.mark.parametrize("name", list(CASES))
