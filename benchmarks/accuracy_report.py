@@ -148,7 +148,9 @@ def main(argv=None) -> int:
         "faces or a lost reflection inside a region the reference says is smooth is counted. "
         "The mask comes from the reference only. The *excl.* column gives its share.",
         "",
-        f"**Bounds.** Robust fp32 (the product's kernel, and the plain one-pixel kernel): "
+        f"**Bounds.** Robust fp32 (the product's kernel, the plain one-pixel kernel, and "
+        "the robust build with `-cl-fast-relaxed-math`, so that switching it on stays "
+        "guarded): "
         f"no NaN, at most {BEYOND_BOUND:.1%} of counted pixels beyond 2/255, hit/miss "
         "within the case's bound (0.1 % for every case here). Robust fp64: no NaN, nothing "
         "beyond 2/255, max error 10⁻⁶, no hit/miss difference. Naive fp32 is held to no "

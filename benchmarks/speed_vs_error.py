@@ -267,7 +267,7 @@ def report(args, renderer, rows, ref_seconds, fast_math, total) -> str:
             )
 
         print("Time relative to fp32 robust (geometric mean over the scenes and sample counts; "
-              "per scene at 16 spp in brackets):")  # fmt: skip
+              "per scene at 16 spp in the other columns):")  # fmt: skip
         print()
         print("| variant | time / fp32 robust | " + " | ".join(scenes) + " |")
         print("|---|---|" + "---|" * len(scenes))
