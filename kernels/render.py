@@ -407,14 +407,11 @@ class Renderer:
             "mrays_per_s": rays / seconds / 1e6 if seconds > 0 else 0.0,
             "device": self.device_name,
             "kernel": feats.describe(
-                n_spheres,
-                n_planes,
-                len(a["triangle_mat"]),
-                len(scene.lights),
-                scene.render.shadows and bool(scene.lights),
-                scene.render.max_depth,
+                n_spheres, n_planes, len(a["triangle_mat"]), len(scene.lights),
+                scene.render.shadows and bool(scene.lights), scene.render.max_depth,
                 scene.render.samples_per_pixel,
-            ),  # fmt: skip
+            )  # fmt: skip
+            + "".join(f" {opt.removeprefix('-cl-')}" for opt in extra_options),
         }
         return RenderResult(image, stats)
 
