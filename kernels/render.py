@@ -369,7 +369,10 @@ class Renderer:
                 np.int32(scene.render.max_depth), np.int32(scene.render.grid),
                 np.int32(scene.render.shadows),
             ]  # fmt: skip
-            out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, image.nbytes)
+            # The kernel writes straight into the numpy array: on a CPU device a
+            # USE_HOST_PTR buffer is that memory, so no copy crosses back
+            out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR,
+                            hostbuf=image)  # fmt: skip
             kernel = cl.Kernel(program, "render")
             kernel.set_args(*args, out)
 
@@ -387,7 +390,12 @@ class Renderer:
                     progress(done)
                 if cancelled is not None and done < 1 and cancelled():
                     raise RenderCancelled(f"cancelled after {row0 + n} of {height} rows")
-            cl.enqueue_copy(self.queue, image, out)
+            # Map once so the host view is coherent (a no-op copy on PoCL's CPU device)
+            mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0,
+                                              image.shape, image.dtype)  # fmt: skip
+            if mapped.ctypes.data != image.ctypes.data:
+                image[...] = mapped
+            mapped.base.release()
         except cl.MemoryError as exc:
             raise RenderError(f"out of device memory: {exc}") from exc
         except cl.Error as exc:
@@ -407,8 +415,12 @@ class Renderer:
             "mrays_per_s": rays / seconds / 1e6 if seconds > 0 else 0.0,
             "device": self.device_name,
             "kernel": feats.describe(
-                n_spheres, n_planes, len(a["triangle_mat"]), len(scene.lights),
-                scene.render.shadows and bool(scene.lights), scene.render.max_depth,
+                n_spheres,
+                n_planes,
+                len(a["triangle_mat"]),
+                len(scene.lights),
+                scene.render.shadows and bool(scene.lights),
+                scene.render.max_depth,
                 scene.render.samples_per_pixel,
             )  # fmt: skip
             + "".join(f" {opt.removeprefix('-cl-')}" for opt in extra_options),
