@@ -22,6 +22,7 @@ import pytest
 
 from kernels.image import encode_image, read_image
 from kernels.program import Features
+from kernels.reference import primary_hits as reference_hits
 from kernels.reference import render_reference
 from kernels.scene import parse_scene
 from tests.conftest import EXAMPLES, SHARED_SCENES
@@ -56,7 +57,9 @@ def compare(renderer, doc: dict, case: str, accuracy_report, **kwargs):
     variant = scene.render.precision + ("" if kwargs.get("robust", True) else " naive")
     if "features" in kwargs:
         variant += " generic"
-    accuracy_report(case, variant, float(np.nanmax(err)), beyond, float("nan"), nans)
+    ours = renderer.primary_hits(scene, robust=kwargs.get("robust", True))
+    hit_miss = float(((ours >= 0) != (reference_hits(scene) >= 0)).mean())
+    accuracy_report(case, variant, float(np.nanmax(err)), beyond, hit_miss, nans)
     return scene, image, ref, err, beyond, nans
 
 
