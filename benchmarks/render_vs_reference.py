@@ -73,7 +73,9 @@ def main(argv=None) -> int:
     renderer = Renderer()
     print(f"device: {renderer.device_name}; {args.width}x{args.height}")
     print()
-    print("| scene | spp | kernel | Mrays/s | numpy float64 | numpy / kernel | max error | > 2/255 |")
+    print(
+        "| scene | spp | kernel | Mrays/s | numpy float64 | numpy / kernel | max error | > 2/255 |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for name in SCENES:
         scene = scene_at(name, args.width, args.height)
