@@ -9,24 +9,39 @@ rows a claim or a reap is about to change, and how to serialise migrations.
   a time; taking the write lock up front means a transaction never reads a snapshot
   it then cannot upgrade (WAL answers that with SQLITE_BUSY at once, whatever the
   busy timeout), so a claim's read-then-update is serialised across processes.
-* PostgreSQL (``postgresql+psycopg://``, a later issue): ordinary transactions;
+* PostgreSQL (``postgresql+psycopg://``): ordinary READ COMMITTED transactions;
   claims lock their candidate row with ``SELECT ... FOR UPDATE SKIP LOCKED`` so that
-  workers never wait on each other, and migrations take an advisory lock. Waking
-  idle workers with LISTEN/NOTIFY would go in :meth:`Backend.notify_submitted`.
+  workers never wait on each other, and migrations take an advisory lock. A
+  transaction that makes a job claimable (submit, release, a reaped lease) sends
+  ``NOTIFY brass_jobs``; idle workers ``LISTEN`` on a connection of their own
+  (:class:`PgListener`) and wake at once instead of polling. Connection failures
+  (a restarted server, a dropped connection) are *transient*: the store retries
+  them (:meth:`Backend.is_transient`).
+
+SQLite has no notifications: an idle worker polls (``poll_seconds``, 0.1 s), which
+costs well under a millisecond a look.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
+import os
+import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection, Engine, make_url
 
-__all__ = ["Backend", "PostgresBackend", "SQLiteBackend", "backend_for"]
+__all__ = ["Backend", "PgListener", "PostgresBackend", "SQLiteBackend", "backend_for"]
+
+log = logging.getLogger("brass.store")
 
 _WRITE = "brass_write"
+CHANNEL = "brass_jobs"
+"""The LISTEN/NOTIFY channel: a job may be claimable now."""
 
 
 class Backend:
@@ -52,11 +67,23 @@ class Backend:
         """``stmt`` selects rows this transaction is about to update; lock them."""
         return stmt.with_for_update(skip_locked=True)
 
+    def share_rows(self, stmt: sa.Select) -> sa.Select:
+        """``stmt`` selects rows that must not change until this transaction ends."""
+        return stmt.with_for_update(read=True)
+
     def migration_lock(self, conn: Connection) -> None:
         """Called inside the migration transaction, before Alembic runs."""
 
     def notify_submitted(self, conn: Connection) -> None:
-        """Called in the transaction that queued a job (LISTEN/NOTIFY hook; no-op)."""
+        """Called in a transaction that made a job claimable (submit, release, reap)."""
+
+    def listener(self) -> PgListener | None:
+        """What an idle worker waits on for :meth:`notify_submitted`; None: poll."""
+        return None
+
+    def is_transient(self, exc: BaseException) -> bool:
+        """Is ``exc`` (a SQLAlchemy error) worth retrying: a lost or refused connection."""
+        return isinstance(exc, sa.exc.DBAPIError) and bool(exc.connection_invalidated)
 
 
 class SQLiteBackend(Backend):
@@ -95,13 +122,115 @@ class SQLiteBackend(Backend):
     def lock_rows(self, stmt: sa.Select) -> sa.Select:
         return stmt  # BEGIN IMMEDIATE already holds the database's write lock
 
+    def share_rows(self, stmt: sa.Select) -> sa.Select:
+        return stmt
+
 
 class PostgresBackend(Backend):
     name = "postgresql"
     _MIGRATION_LOCK = 0x62726173  # "bras"
 
+    def create_engine(self) -> Engine:
+        # pool_pre_ping: a pooled connection that a restarted server dropped is
+        # replaced on checkout instead of failing the next statement.
+        return sa.create_engine(
+            self.url,
+            pool_pre_ping=True,
+            pool_size=5,
+            max_overflow=20,
+            pool_timeout=30,
+            connect_args={"connect_timeout": 10, "application_name": _application_name()},
+        )
+
     def migration_lock(self, conn: Connection) -> None:
         conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": self._MIGRATION_LOCK})
+
+    def notify_submitted(self, conn: Connection) -> None:
+        # Delivered at commit; several in one transaction are folded into one.
+        conn.execute(sa.text("SELECT pg_notify(:channel, '')"), {"channel": CHANNEL})
+
+    def listener(self) -> PgListener:
+        return PgListener(self.conninfo())
+
+    def conninfo(self) -> str:
+        """The URL as libpq (psycopg) takes it: ``postgresql://user@host:port/db?...``."""
+        return self.url.set(drivername="postgresql").render_as_string(hide_password=False)
+
+    def is_transient(self, exc: BaseException) -> bool:
+        if super().is_transient(exc):
+            return True
+        # psycopg's OperationalError: connection refused or lost, the server shutting
+        # down or starting up, a deadlock or serialisation failure (all worth a retry).
+        return isinstance(exc, sa.exc.OperationalError)
+
+
+def _application_name() -> str:
+    return f"brass:{socket.gethostname()}:{os.getpid()}"[:63]
+
+
+class PgListener:
+    """``LISTEN brass_jobs`` on a dedicated autocommit psycopg connection.
+
+    :meth:`wait` returns True when a notification arrived (or the connection was just
+    (re)opened, when one may have been missed), False after ``timeout`` seconds of
+    silence. A lost connection is reopened on a later call, at most once a second;
+    meanwhile :meth:`wait` just sleeps, so a worker falls back to polling.
+    """
+
+    RECONNECT_SECONDS = 1.0
+
+    def __init__(self, conninfo: str):
+        self.conninfo = conninfo
+        self._conn = None
+        self._retry_at = 0.0
+
+    def _connect(self) -> bool:
+        import psycopg
+
+        if time.monotonic() < self._retry_at:
+            return False
+        try:
+            conn = psycopg.connect(
+                self.conninfo,
+                autocommit=True,
+                connect_timeout=5,
+                application_name=_application_name() + ":listen",
+            )
+            conn.execute(f"LISTEN {CHANNEL}")
+        except psycopg.Error as exc:
+            self._retry_at = time.monotonic() + self.RECONNECT_SECONDS
+            log.warning("LISTEN %s: cannot connect (%s); polling meanwhile", CHANNEL, exc)
+            return False
+        self._conn = conn
+        return True
+
+    def wait(self, timeout: float) -> bool:
+        import psycopg
+
+        if self._conn is None:
+            if self._connect():
+                return True  # notifications sent while we were away are lost: look now
+            time.sleep(timeout)
+            return False
+        try:
+            # (The generator holds the connection's lock until it is closed: never
+            # nest a second notifies() inside it.)
+            notified = bool(list(self._conn.notifies(timeout=timeout, stop_after=1)))
+            if notified:
+                # Several submissions wake us once: drain what is already here.
+                list(self._conn.notifies(timeout=0.001))
+            return notified
+        except psycopg.Error as exc:
+            log.warning("LISTEN %s: connection lost (%s)", CHANNEL, exc)
+            self.close()
+            self._retry_at = time.monotonic() + self.RECONNECT_SECONDS
+            return True
+
+    def close(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(Exception):
+                self._conn.close()
+            self._conn = None
 
 
 def backend_for(url: str) -> Backend:

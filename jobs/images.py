@@ -1,4 +1,12 @@
-"""Finished images on disk, under names this module makes.
+"""Finished images, under names this module makes: on disk, or in the database.
+
+Two stores behind one interface (``put``, ``get_bytes``, ``exists``, ``delete``,
+``keys``, ``created``, ``prune_cache``); :func:`open_image_store` picks one by the
+job store's database: files for SQLite (one machine), the database for PostgreSQL,
+so that every API host serves every image and no directory is shared between hosts.
+
+Files (:class:`ImageStore`)
+---------------------------
 
 Layout (``<data_dir>/images/``)::
 
@@ -14,6 +22,15 @@ of the attempt that replaced it.
 Files are written by OpenImageIO (:mod:`kernels.image`) to a temporary name and then
 hard-linked into place, which fails if the name exists: the master is written once
 and never replaced; the directory is fsynced so a finished image survives a crash.
+
+The database (:class:`DatabaseImageStore`)
+------------------------------------------
+The float master, EXR-encoded once, is a row of the ``images`` table (``bytea`` on
+PostgreSQL), inserted only while the attempt still holds its job (the job row is
+share-locked meanwhile, so a reap cannot take the job up mid-insert; a stale attempt
+gets :class:`NotOwned`). Conversions (and the master itself, once read) are cached
+per host under ``<data_dir>/image-cache/images/`` in the same layout as the file store;
+:meth:`DatabaseImageStore.prune_cache` drops cached images the database no longer has.
 """
 
 from __future__ import annotations
@@ -25,12 +42,31 @@ import shutil
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.exc import IntegrityError
 
-from kernels.image import FORMATS, read_image, write_image
+from kernels.image import FORMATS, encode_image, read_image, write_image
 
-__all__ = ["ImageStore", "image_key", "parse_image_key"]
+if TYPE_CHECKING:
+    from jobs.store import JobStore
+
+__all__ = [
+    "DatabaseImageStore",
+    "ImageStore",
+    "NotOwned",
+    "image_key",
+    "open_image_store",
+    "parse_image_key",
+]
+
+
+class NotOwned(Exception):
+    """The attempt no longer holds its job (cancelled or taken up again): its image
+    was not stored."""
+
 
 _JOB_ID = re.compile(r"[0-9a-f]{32}")
 _KEY = re.compile(r"([0-9a-f]{32})-([1-9][0-9]{0,9})")
@@ -100,6 +136,17 @@ class ImageStore:
     def exists(self, image_key: str) -> bool:
         return self.path(image_key).is_file()
 
+    def created(self, image_key: str) -> float | None:
+        """When the image was stored (POSIX seconds); None if it is not there."""
+        try:
+            return self._dir(image_key).stat().st_mtime
+        except FileNotFoundError:
+            return None
+
+    def prune_cache(self) -> int:
+        """Nothing to do: the files are the images themselves."""
+        return 0
+
     def get_bytes(self, image_key: str, format: str) -> bytes:
         """The image as a ``format`` file (png, jpg, exr, tiff), converted from the
         master on first request and cached. FileNotFoundError once deleted."""
@@ -140,3 +187,152 @@ class ImageStore:
             for entry in shard.iterdir():
                 if _KEY.fullmatch(entry.name) and entry.name[:2] == shard.name:
                     yield entry.name
+
+
+def _check_format(format: str) -> None:
+    if format not in FORMATS:
+        raise ValueError(f"unsupported image format {format!r}; supported: {', '.join(FORMATS)}")
+
+
+class DatabaseImageStore:
+    """Images in the job store's database (the ``images`` table); conversions cached
+    under ``<data_dir>/image-cache`` on this host. The same interface as
+    :class:`ImageStore`; ``put`` raises :class:`NotOwned` for a stale attempt."""
+
+    def __init__(self, store: JobStore, data_dir: str | os.PathLike):
+        from jobs.schema import images, jobs
+
+        self.store = store
+        self._images = images
+        self._jobs = jobs
+        # A file store used as this host's cache: the same names and layout.
+        self.cache = ImageStore(Path(data_dir) / "image-cache")
+
+    def put(self, job_id: str, attempt: int, image: np.ndarray, metadata: dict) -> str:
+        """Store the float master of ``job_id``'s ``attempt`` once, as EXR, if that
+        attempt still holds the job; its key. FileExistsError if stored already."""
+        key = image_key(job_id, attempt)
+        data = encode_image(image, "exr", metadata=metadata)
+        t, jobs = self._images, self._jobs
+        store = self.store
+
+        def insert(retrying: bool) -> None:
+            with store.backend.write(store.engine) as conn:
+                owned = conn.execute(
+                    store.backend.share_rows(
+                        sa.select(jobs.c.id).where(
+                            jobs.c.id == job_id,
+                            jobs.c.attempts == attempt,
+                            jobs.c.status == "running",
+                        )
+                    )
+                ).first()
+                if owned is None:
+                    raise NotOwned(f"job {job_id} is no longer held by attempt {attempt}")
+                if (
+                    retrying
+                    and conn.execute(sa.select(t.c.image_key).where(t.c.image_key == key)).first()
+                ):
+                    return  # the first try's commit went through
+                conn.execute(
+                    t.insert().values(
+                        image_key=key,
+                        job_id=job_id,
+                        attempt=attempt,
+                        format="exr",
+                        bytes=data,
+                        created_at=store.now(),
+                    )
+                )
+
+        try:
+            store._retrying(insert)
+        except IntegrityError:
+            raise FileExistsError(key) from None
+        return key
+
+    def _master(self, key: str) -> bytes:
+        t = self._images
+        stmt = sa.select(t.c.bytes).where(t.c.image_key == key)
+        rows = self.store._retrying(lambda _: self.store._all(stmt))
+        if not rows:
+            raise FileNotFoundError(key)
+        return bytes(rows[0][0])
+
+    def exists(self, image_key: str) -> bool:
+        parse_image_key(image_key)
+        return self.created(image_key) is not None
+
+    def created(self, image_key: str) -> float | None:
+        t = self._images
+        stmt = sa.select(t.c.created_at).where(t.c.image_key == image_key)
+        rows = self.store._retrying(lambda _: self.store._all(stmt))
+        return rows[0][0].timestamp() if rows else None
+
+    def get_bytes(self, image_key: str, format: str) -> bytes:
+        """The image as a ``format`` file: from this host's cache, else converted from
+        the master read from the database (then cached). FileNotFoundError once deleted."""
+        _check_format(format)
+        directory = self.cache._dir(image_key)  # checks the key
+        name = MASTER if format == "exr" else f"image{FORMATS[format].extension}"
+        with contextlib.suppress(FileNotFoundError):
+            return (directory / name).read_bytes()
+        master = self._master(image_key)
+        directory.mkdir(parents=True, exist_ok=True)
+        if format == "exr":
+            data = master
+        else:
+            pixels, found = read_image(master, "exr")
+            metadata = {k: v for k, v in found.items() if k.startswith("brass:") or k in _CARRIED}
+            data = encode_image(pixels, format, metadata=metadata)
+        tmp = directory / f".{name}.{uuid.uuid4().hex}"
+        try:
+            tmp.write_bytes(data)
+            os.link(tmp, directory / name)
+        except FileExistsError:
+            pass  # a concurrent request cached it first: same bytes
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        return data
+
+    def delete(self, image_key: str) -> None:
+        """Remove the image from the database and this host's cache (no error if gone)."""
+        parse_image_key(image_key)
+        t = self._images
+        store = self.store
+
+        def delete(_):
+            with store.backend.write(store.engine) as conn:
+                conn.execute(t.delete().where(t.c.image_key == image_key))
+
+        store._retrying(delete)
+        self.cache.delete(image_key)
+
+    def keys(self) -> Iterator[str]:
+        """Every image key in the database."""
+        stmt = sa.select(self._images.c.image_key).order_by(self._images.c.image_key)
+        for (key,) in self.store._retrying(lambda _: self.store._all(stmt)):
+            yield key
+
+    def prune_cache(self) -> int:
+        """Drop this host's cached copies of images the database no longer has (expired
+        or deleted on another host); how many."""
+        cached = list(self.cache.keys())
+        if not cached:
+            return 0
+        live = set(self.keys())
+        pruned = 0
+        for key in cached:
+            if key not in live:
+                self.cache.delete(key)
+                pruned += 1
+        return pruned
+
+
+def open_image_store(store: JobStore, data_dir: str | os.PathLike):
+    """The image store that goes with ``store``: files under ``data_dir`` for SQLite,
+    the database (with a cache under ``data_dir``) for PostgreSQL."""
+    if store.backend.name == "postgresql":
+        return DatabaseImageStore(store, data_dir)
+    return ImageStore(data_dir)

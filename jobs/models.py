@@ -15,6 +15,7 @@ __all__ = [
     "Job",
     "JobNotFound",
     "JobStatus",
+    "WorkerRecord",
     "FINISHED",
     "iso_utc",
 ]
@@ -119,3 +120,32 @@ class ClaimRecord:
     ended_at: datetime | None
     outcome: str | None
     """None while the claim holds; else succeeded, failed, cancelled, released or expired."""
+
+
+@dataclass(frozen=True)
+class WorkerRecord:
+    """One worker process in the registry (``GET /v1/workers``)."""
+
+    id: str
+    host: str
+    pid: int
+    device: str | None
+    started_at: datetime
+    last_heartbeat: datetime
+    current_job: str | None
+    jobs_done: int
+    state: str
+    """active, lost (silent for longer than its lease) or stopped (cleanly)."""
+
+    def to_api(self) -> dict:
+        return {
+            "id": self.id,
+            "host": self.host,
+            "pid": self.pid,
+            "device": self.device,
+            "state": self.state,
+            "current_job": self.current_job,
+            "jobs_done": self.jobs_done,
+            "started_at": iso_utc(self.started_at),
+            "last_heartbeat": iso_utc(self.last_heartbeat),
+        }

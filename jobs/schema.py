@@ -6,7 +6,10 @@ this file does). ``tests/jobs/test_migrations.py`` checks the two agree.
 
 The table *is* the queue: ``status = 'queued'`` rows ordered by priority (highest
 first), then ``seq`` (insertion order, i.e. oldest first). ``job_claims`` logs every
-claim ever made, one row per ``(job_id, attempt)``.
+claim ever made, one row per ``(job_id, attempt)``. ``workers`` is the registry of
+worker processes (one row each, kept up to date by their heartbeats); ``images``
+holds the rendered float masters when images live in the database (PostgreSQL:
+every API host can then serve every image).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from datetime import UTC, datetime
 import sqlalchemy as sa
 from sqlalchemy.types import TypeDecorator
 
-__all__ = ["UTCDateTime", "claims", "jobs", "metadata"]
+__all__ = ["UTCDateTime", "claims", "images", "jobs", "metadata", "workers"]
 
 
 class UTCDateTime(TypeDecorator):
@@ -104,4 +107,43 @@ claims = sa.Table(
     sa.Column("ended_at", UTCDateTime),
     sa.Column("outcome", sa.String(16)),
     sa.UniqueConstraint("job_id", "attempt", name="uq_job_claims_job_attempt"),
+)
+
+WORKER_STATES = ("active", "lost", "stopped")
+
+workers = sa.Table(
+    "workers",
+    metadata,
+    sa.Column("id", sa.String(255), primary_key=True),
+    sa.Column("host", sa.String(255), nullable=False),
+    sa.Column("pid", sa.Integer, nullable=False),
+    sa.Column("device", sa.String(255)),
+    sa.Column("started_at", UTCDateTime, nullable=False),
+    sa.Column("last_heartbeat", UTCDateTime, nullable=False),
+    # last_heartbeat + the worker's lease: silent past this, the worker is lost.
+    sa.Column("lease_expires_at", UTCDateTime, nullable=False),
+    sa.Column("current_job", sa.String(32)),
+    sa.Column("jobs_done", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("state", sa.String(16), nullable=False),
+    sa.CheckConstraint(
+        "state IN (" + ", ".join(f"'{s}'" for s in WORKER_STATES) + ")", name="ck_workers_state"
+    ),
+    sa.Index("ix_workers_state", "state", "lease_expires_at"),
+)
+
+images = sa.Table(
+    "images",
+    metadata,
+    sa.Column("image_key", sa.String(128), primary_key=True),
+    sa.Column(
+        "job_id",
+        sa.String(32),
+        sa.ForeignKey("jobs.id", ondelete="CASCADE", name="fk_images_job_id"),
+        nullable=False,
+    ),
+    sa.Column("attempt", sa.Integer, nullable=False),
+    sa.Column("format", sa.String(8), nullable=False),
+    sa.Column("bytes", sa.LargeBinary, nullable=False),
+    sa.Column("created_at", UTCDateTime, nullable=False),
+    sa.Index("ix_images_job_id", "job_id"),
 )

@@ -26,6 +26,25 @@ retrying one that failed to build or ran out of memory would fail again).
 log (so the fencing token stays unique), but ``releases`` is bumped and the limit is
 checked against ``attempts - releases``.
 
+Workers
+-------
+Worker processes register in the ``workers`` table (:meth:`register_worker`) and keep
+their row fresh: a claim, a job heartbeat and a finished job update it in the same
+transaction, and an idle worker calls :meth:`worker_heartbeat`. A worker silent for
+longer than its lease is marked ``lost`` by the next reap (and shown so by
+:meth:`workers` at once); its job's lease runs out at the same time and the job is
+taken up again.
+
+Transient errors
+----------------
+On PostgreSQL a dropped connection or a restarted server raises OperationalError.
+Every method retries such errors with backoff for up to ``retry_seconds``, and is
+safe to retry even when the failure hid a commit: a submission keeps its job id (a
+retry finds the job it inserted), and a fenced write that finds its own outcome in
+the claims log reports success. A claim whose commit was lost costs one attempt (its
+lease runs out). :meth:`owns` and :meth:`heartbeat` are not retried: a rendering
+worker goes on and asks again at its next tile.
+
 Times are timezone-aware UTC, from the clock passed in (default: the system clock).
 """
 
@@ -34,6 +53,10 @@ from __future__ import annotations
 import base64
 import binascii
 import contextlib
+import logging
+import os
+import socket
+import time
 import uuid
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
@@ -45,7 +68,7 @@ from alembic.config import Config
 from alembic.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy.engine import Connection
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError
 
 from jobs.backends import backend_for
 from jobs.models import (
@@ -58,13 +81,20 @@ from jobs.models import (
     Job,
     JobNotFound,
     JobStatus,
+    WorkerRecord,
 )
 from jobs.schema import claims as claims_t
 from jobs.schema import jobs as jobs_t
+from jobs.schema import workers as workers_t
 
 __all__ = ["JobStore", "MIGRATIONS"]
 
 MIGRATIONS = Path(__file__).with_name("migrations")
+
+log = logging.getLogger("brass.store")
+
+RETRY_DELAYS = (0.05, 0.1, 0.2, 0.4, 0.8, 1.0, 1.5, 2.0)
+"""Seconds between the retries of a transient error (then 2 s each, up to the budget)."""
 
 _Q, _R = JobStatus.QUEUED.value, JobStatus.RUNNING.value
 _JOB_COLUMNS = [c for c in jobs_t.c if c.name not in ("seq", "releases", "lease_expires_at")]
@@ -119,21 +149,49 @@ class JobStore:
     instance per process (the engine is not fork-safe)."""
 
     def __init__(
-        self, url: str, *, migrate: bool = True, clock: Callable[[], datetime] | None = None
+        self,
+        url: str,
+        *,
+        migrate: bool = True,
+        clock: Callable[[], datetime] | None = None,
+        retry_seconds: float = 15.0,
     ):
         self.url = url
         self.backend = backend_for(url)
         self.engine = self.backend.create_engine()
         self._clock = clock or _utcnow
+        self.retry_seconds = float(retry_seconds)
+        self._listener = None
         if migrate:
             self.migrate()
+
+    def _retrying(self, fn: Callable[[bool], object]):
+        """``fn(retrying)``, again after a transient error (``retrying`` then True),
+        with backoff, for up to ``retry_seconds``."""
+        deadline = time.monotonic() + self.retry_seconds
+        tries = 0
+        while True:
+            try:
+                return fn(tries > 0)
+            except DBAPIError as exc:
+                delay = RETRY_DELAYS[min(tries, len(RETRY_DELAYS) - 1)]
+                if not self.backend.is_transient(exc) or time.monotonic() + delay > deadline:
+                    raise
+                tries += 1
+                log.warning(
+                    "job store: %s; retry %d in %.2f s",
+                    str(exc.orig or exc).strip().splitlines()[0][:200],
+                    tries,
+                    delay,
+                )
+                time.sleep(delay)
 
     # -- lifecycle -------------------------------------------------------------
 
     def migrate(self) -> None:
         """``alembic upgrade head``, serialised across processes; nothing (not even
         Alembic's logging) when the database is at head already."""
-        self.run_alembic(command.upgrade, "head", skip_at_head=True)
+        self._retrying(lambda _: self.run_alembic(command.upgrade, "head", skip_at_head=True))
 
     def run_alembic(self, cmd: Callable[..., object], *args, skip_at_head: bool = False) -> None:
         """Run an Alembic ``command`` (upgrade, downgrade, ...) on this database, in
@@ -150,6 +208,9 @@ class JobStore:
             cmd(cfg, *args)
 
     def close(self) -> None:
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
         self.engine.dispose()
 
     def __enter__(self) -> JobStore:
@@ -190,6 +251,7 @@ class JobStore:
             existing = self._by_key(idempotency_key)
             if existing is not None:
                 return self._replay(existing, body_sha256), False
+        # The id is chosen here, so that a retry after a lost commit finds the job.
         job_id = uuid.uuid4().hex
         row = {
             "id": job_id,
@@ -206,11 +268,18 @@ class JobStore:
             "body_sha256": body_sha256,
             "expired": False,
         }
-        try:
+
+        def insert(retrying: bool) -> Job:
+            if retrying:
+                with contextlib.suppress(JobNotFound), self._read() as conn:
+                    return self._get(conn, job_id)
             with self._write() as conn:
                 conn.execute(jobs_t.insert().values(row))
                 self.backend.notify_submitted(conn)
-                job = self._get(conn, job_id)
+                return self._get(conn, job_id)
+
+        try:
+            job = self._retrying(insert)
         except IntegrityError:
             # Another request with the same key won the race.
             existing = self._by_key(idempotency_key) if idempotency_key is not None else None
@@ -229,10 +298,13 @@ class JobStore:
         return job
 
     def _by_key(self, key: str) -> Job | None:
-        with self._read() as conn:
-            row = conn.execute(
-                sa.select(*_JOB_COLUMNS).where(jobs_t.c.idempotency_key == key)
-            ).first()
+        def read(_):
+            with self._read() as conn:
+                return conn.execute(
+                    sa.select(*_JOB_COLUMNS).where(jobs_t.c.idempotency_key == key)
+                ).first()
+
+        row = self._retrying(read)
         return _job(row) if row is not None else None
 
     @staticmethod
@@ -243,8 +315,11 @@ class JobStore:
         return _job(row)
 
     def get(self, job_id: str) -> Job:
-        with self._read() as conn:
-            return self._get(conn, job_id)
+        def read(_):
+            with self._read() as conn:
+                return self._get(conn, job_id)
+
+        return self._retrying(read)
 
     def list(
         self,
@@ -270,23 +345,35 @@ class JobStore:
             stmt = stmt.where(jobs_t.c.status == JobStatus(status).value)
         if cursor is not None:
             stmt = stmt.where(jobs_t.c.seq < _decode_cursor(cursor))
-        with self._read() as conn:
-            rows = conn.execute(stmt).all()
+        rows = self._retrying(lambda _: self._all(stmt))
         page = rows[:limit]
         next_cursor = _encode_cursor(page[-1].seq) if len(rows) > limit else None
         return [_job(r) for r in page], next_cursor
+
+    def _all(self, stmt) -> list:
+        with self._read() as conn:
+            return conn.execute(stmt).all()
 
     def cancel(self, job_id: str) -> Job:
         """queued or running -> cancelled (a running job's worker stops at its next
         tile: its heartbeat and ownership checks fail). Finished jobs raise
         :class:`InvalidTransition`."""
+        return self._retrying(lambda retrying: self._cancel(job_id, retrying))
+
+    def _cancel(self, job_id: str, retrying: bool) -> Job:
         now = self.now()
         with self._write() as conn:
+            # FOR UPDATE (waiting, not skipping): a worker completing the job at the
+            # same moment either commits first (then this is refused) or waits.
             row = conn.execute(
-                sa.select(jobs_t.c.status, jobs_t.c.attempts).where(jobs_t.c.id == job_id)
+                sa.select(jobs_t.c.status, jobs_t.c.attempts)
+                .where(jobs_t.c.id == job_id)
+                .with_for_update()
             ).first()
             if row is None:
                 raise JobNotFound(job_id)
+            if retrying and row.status == JobStatus.CANCELLED.value:
+                return self._get(conn, job_id)  # our first try did commit
             if JobStatus(row.status) in FINISHED:
                 raise InvalidTransition(
                     f"job {job_id} is {row.status}; only queued or running jobs can be cancelled"
@@ -298,28 +385,28 @@ class JobStore:
             )
             if row.status == _R:
                 self._end_claim(conn, job_id, row.attempts, "cancelled", now)
+                self._worker_done(conn, job_id, row.attempts, succeeded=False)
             return self._get(conn, job_id)
 
     def queue_depth(self) -> int:
-        with self._read() as conn:
-            return conn.execute(
-                sa.select(sa.func.count()).select_from(jobs_t).where(jobs_t.c.status == _Q)
-            ).scalar_one()
+        stmt = sa.select(sa.func.count()).select_from(jobs_t).where(jobs_t.c.status == _Q)
+        return self._retrying(lambda _: self._all(stmt))[0][0]
 
     def counts(self) -> dict[str, int]:
         """Jobs by state, every state present (0 where none)."""
         out = {s.value: 0 for s in JobStatus}
-        with self._read() as conn:
-            for status, n in conn.execute(
-                sa.select(jobs_t.c.status, sa.func.count()).group_by(jobs_t.c.status)
-            ):
-                out[status] = n
+        stmt = sa.select(jobs_t.c.status, sa.func.count()).group_by(jobs_t.c.status)
+        for status, n in self._retrying(lambda _: self._all(stmt)):
+            out[status] = n
         return out
 
     def expire_images(self, older_than_seconds: float) -> list[str]:
         """Mark the images of jobs that succeeded at least ``older_than_seconds`` ago
         expired; return their image keys, for the caller to delete."""
         cutoff = self.now() - timedelta(seconds=older_than_seconds)
+        return self._retrying(lambda _: self._expire_images(cutoff))
+
+    def _expire_images(self, cutoff: datetime) -> list[str]:
         with self._write() as conn:
             rows = conn.execute(
                 self.backend.lock_rows(
@@ -344,6 +431,9 @@ class JobStore:
         """Take the next queued job (highest priority, then oldest) with a lease of
         ``lease_seconds``; None when the queue is empty. Expired leases are reaped
         first, in the same transaction."""
+        return self._retrying(lambda _: self._claim(worker_id, lease_seconds))
+
+    def _claim(self, worker_id: str, lease_seconds: float) -> Claim | None:
         now = self.now()
         with self._write() as conn:
             self._reap(conn, now)
@@ -377,7 +467,44 @@ class JobStore:
                     job_id=job.id, attempt=job.attempts, worker_id=worker_id, claimed_at=now
                 )
             )
+            conn.execute(
+                workers_t.update()
+                .where(workers_t.c.id == worker_id)
+                .values(current_job=job.id, **self._alive(now, lease_seconds))
+            )
         return Claim(job=job, attempt=job.attempts)
+
+    @staticmethod
+    def _alive(now: datetime, lease_seconds: float) -> dict:
+        """A worker row's values for "heard from it just now"."""
+        return {
+            "last_heartbeat": now,
+            "lease_expires_at": now + timedelta(seconds=lease_seconds),
+            "state": "active",
+        }
+
+    @staticmethod
+    def _claim_worker(job_id: str, attempt: int):
+        """The worker that made claim ``(job_id, attempt)`` (a scalar subquery)."""
+        return (
+            sa.select(claims_t.c.worker_id)
+            .where(claims_t.c.job_id == job_id, claims_t.c.attempt == attempt)
+            .scalar_subquery()
+        )
+
+    def _worker_done(self, conn: Connection, job_id: str, attempt: int, *, succeeded: bool):
+        """The claim's worker no longer runs the job (and has done one more, if so)."""
+        values: dict = {"current_job": None}
+        if succeeded:
+            values["jobs_done"] = workers_t.c.jobs_done + 1
+        conn.execute(
+            workers_t.update()
+            .where(
+                workers_t.c.id == self._claim_worker(job_id, attempt),
+                workers_t.c.current_job == job_id,
+            )
+            .values(**values)
+        )
 
     def _owned(self, job_id: str, attempt: int):
         """The WHERE clause every fenced write carries."""
@@ -385,7 +512,7 @@ class JobStore:
 
     def owns(self, job_id: str, attempt: int) -> bool:
         """A cheap read: does ``attempt`` still hold ``job_id`` (running, not cancelled,
-        not taken up again)?"""
+        not taken up again)? Not retried (see the module docstring)."""
         with self._read() as conn:
             row = conn.execute(sa.select(sa.literal(1)).where(self._owned(job_id, attempt))).first()
         return row is not None
@@ -393,8 +520,9 @@ class JobStore:
     def heartbeat(
         self, job_id: str, attempt: int, *, progress: float, lease_seconds: float
     ) -> bool:
-        """Record progress and extend the lease. False when the attempt no longer
-        holds the job (cancelled, or taken up again): the worker must stop."""
+        """Record progress and extend the lease (the job's and its worker's). False
+        when the attempt no longer holds the job (cancelled, or taken up again): the
+        worker must stop. Not retried (see the module docstring)."""
         now = self.now()
         with self._write() as conn:
             result = conn.execute(
@@ -406,11 +534,36 @@ class JobStore:
                     lease_expires_at=now + timedelta(seconds=lease_seconds),
                 )
             )
+            if result.rowcount == 1:
+                conn.execute(
+                    workers_t.update()
+                    .where(workers_t.c.id == self._claim_worker(job_id, attempt))
+                    .values(**self._alive(now, lease_seconds))
+                )
         return result.rowcount == 1
 
     def _finish(self, job_id: str, attempt: int, outcome: str, **values) -> bool:
-        """End ``attempt``'s claim with ``outcome`` and set ``values``, fenced."""
+        """End ``attempt``'s claim with ``outcome`` and set ``values``, fenced. A retry
+        that finds the claim already ended with ``outcome`` (the first try's commit
+        went through) reports success."""
+        return self._retrying(
+            lambda retrying: (
+                (retrying and self._claim_outcome(job_id, attempt) == outcome)
+                or self._finish_once(job_id, attempt, outcome, values)
+            )
+        )
+
+    def _claim_outcome(self, job_id: str, attempt: int) -> str | None:
+        with self._read() as conn:
+            return conn.execute(
+                sa.select(claims_t.c.outcome).where(
+                    claims_t.c.job_id == job_id, claims_t.c.attempt == attempt
+                )
+            ).scalar()
+
+    def _finish_once(self, job_id: str, attempt: int, outcome: str, values: dict) -> bool:
         now = self.now()
+        values = dict(values)
         if outcome in ("succeeded", "failed"):
             values["finished_at"] = now
         with self._write() as conn:
@@ -422,6 +575,9 @@ class JobStore:
             if result.rowcount != 1:
                 return False
             self._end_claim(conn, job_id, attempt, outcome, now)
+            self._worker_done(conn, job_id, attempt, succeeded=outcome == "succeeded")
+            if outcome == "released":
+                self.backend.notify_submitted(conn)
         return True
 
     def complete(self, job_id: str, attempt: int, *, stats: dict, image_key: str) -> bool:
@@ -463,9 +619,14 @@ class JobStore:
 
     def reap_expired(self) -> int:
         """Take up every running job whose lease has run out: back to queued, or
-        failed once ``max_attempts`` claims have expired. Returns how many."""
-        with self._write() as conn:
-            return self._reap(conn, self.now())
+        failed once ``max_attempts`` claims have expired; mark workers silent past
+        their lease ``lost``. Returns how many jobs."""
+
+        def reap(_):
+            with self._write() as conn:
+                return self._reap(conn, self.now())
+
+        return self._retrying(reap)
 
     def _reap(self, conn: Connection, now: datetime) -> int:
         rows = conn.execute(
@@ -501,7 +662,30 @@ class JobStore:
                 .values(lease_expires_at=None, **values)
             )
             self._end_claim(conn, r.id, r.attempts, "expired", now)
+            self._worker_done(conn, r.id, r.attempts, succeeded=False)
+        if rows:
+            self.backend.notify_submitted(conn)
+        self._mark_lost(conn, now)
         return len(rows)
+
+    def _mark_lost(self, conn: Connection, now: datetime) -> None:
+        lost = (
+            conn.execute(
+                self.backend.lock_rows(
+                    sa.select(workers_t.c.id).where(
+                        workers_t.c.state == "active", workers_t.c.lease_expires_at < now
+                    )
+                )
+            )
+            .scalars()
+            .all()
+        )
+        if lost:
+            conn.execute(
+                workers_t.update()
+                .where(workers_t.c.id.in_(lost), workers_t.c.state == "active")
+                .values(state="lost", current_job=None)
+            )
 
     @staticmethod
     def _end_claim(conn: Connection, job_id: str, attempt: int, outcome: str, now) -> None:
@@ -516,15 +700,129 @@ class JobStore:
         stmt = sa.select(claims_t).order_by(claims_t.c.id)
         if job_id is not None:
             stmt = stmt.where(claims_t.c.job_id == job_id)
-        with self._read() as conn:
-            return [
-                ClaimRecord(
-                    job_id=r.job_id,
-                    attempt=r.attempt,
-                    worker_id=r.worker_id,
-                    claimed_at=r.claimed_at,
-                    ended_at=r.ended_at,
-                    outcome=r.outcome,
+        return [
+            ClaimRecord(
+                job_id=r.job_id,
+                attempt=r.attempt,
+                worker_id=r.worker_id,
+                claimed_at=r.claimed_at,
+                ended_at=r.ended_at,
+                outcome=r.outcome,
+            )
+            for r in self._retrying(lambda _: self._all(stmt))
+        ]
+
+    # -- waiting for work ------------------------------------------------------------
+
+    def wait_for_work(self, timeout: float) -> bool:
+        """Block up to ``timeout`` seconds for a job to become claimable. On PostgreSQL,
+        LISTEN: True as soon as a submit, release or reap is notified. On SQLite (no
+        notifications), sleep and return False: the caller polls."""
+        if self._listener is None:
+            self._listener = self.backend.listener()
+            if self._listener is None:
+                time.sleep(timeout)
+                return False
+        return self._listener.wait(timeout)
+
+    @property
+    def notifies(self) -> bool:
+        """Does :meth:`wait_for_work` wake on new work (else an idle worker must poll)?"""
+        return self.backend.name == "postgresql"
+
+    # -- the worker registry -----------------------------------------------------------
+
+    def register_worker(
+        self,
+        worker_id: str,
+        *,
+        lease_seconds: float,
+        device: str | None = None,
+        host: str | None = None,
+        pid: int | None = None,
+    ) -> None:
+        """Add (or revive) ``worker_id`` in the registry, ``active``."""
+        now = self.now()
+        row = {
+            "host": host or socket.gethostname(),
+            "pid": os.getpid() if pid is None else pid,
+            "device": device,
+            "started_at": now,
+            "current_job": None,
+            "jobs_done": 0,
+            **self._alive(now, lease_seconds),
+        }
+
+        def register(_):
+            with self._write() as conn:
+                updated = conn.execute(
+                    workers_t.update().where(workers_t.c.id == worker_id).values(**row)
+                ).rowcount
+                if not updated:
+                    conn.execute(workers_t.insert().values(id=worker_id, **row))
+
+        self._retrying(register)
+
+    def worker_heartbeat(self, worker_id: str, *, lease_seconds: float) -> bool:
+        """An idle worker is alive (a busy one is heard from through its job's
+        heartbeats). False if it is not registered."""
+
+        def beat(_):
+            with self._write() as conn:
+                return conn.execute(
+                    workers_t.update()
+                    .where(workers_t.c.id == worker_id, workers_t.c.state != "stopped")
+                    .values(**self._alive(self.now(), lease_seconds))
+                ).rowcount
+
+        return self._retrying(beat) == 1
+
+    def worker_stopped(self, worker_id: str) -> None:
+        """``worker_id`` stopped cleanly (its job was finished or handed back)."""
+
+        def stop(_):
+            with self._write() as conn:
+                conn.execute(
+                    workers_t.update()
+                    .where(workers_t.c.id == worker_id)
+                    .values(state="stopped", current_job=None, last_heartbeat=self.now())
                 )
-                for r in conn.execute(stmt)
-            ]
+
+        self._retrying(stop)
+
+    def workers(self, *, state: str | None = None, limit: int = 500) -> list[WorkerRecord]:
+        """The registry, most recently started first. A worker whose lease ran out is
+        reported ``lost`` even before a reap has marked it so."""
+        now = self.now()
+        stmt = sa.select(workers_t).order_by(workers_t.c.started_at.desc()).limit(limit)
+        records = []
+        for r in self._retrying(lambda _: self._all(stmt)):
+            silent = r.state == "active" and r.lease_expires_at < now
+            record = WorkerRecord(
+                id=r.id,
+                host=r.host,
+                pid=r.pid,
+                device=r.device,
+                started_at=r.started_at,
+                last_heartbeat=r.last_heartbeat,
+                current_job=None if silent else r.current_job,
+                jobs_done=r.jobs_done,
+                state="lost" if silent else r.state,
+            )
+            if state is None or record.state == state:
+                records.append(record)
+        return records
+
+    def forget_workers(self, older_than_seconds: float) -> int:
+        """Delete lost and stopped workers not heard from for ``older_than_seconds``."""
+        cutoff = self.now() - timedelta(seconds=older_than_seconds)
+
+        def forget(_):
+            with self._write() as conn:
+                return conn.execute(
+                    workers_t.delete().where(
+                        workers_t.c.state != "active", workers_t.c.last_heartbeat < cutoff
+                    )
+                ).rowcount
+
+        return self._retrying(forget)

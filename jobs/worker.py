@@ -16,6 +16,13 @@ again when the lease runs out.
 A render that fails (scene refused, kernel build error, device error, out of
 memory, the image cannot be written) fails its job with the reason; the worker opens
 a fresh OpenCL context and goes on with the next job.
+
+Registry and waiting: :meth:`Worker.run_forever` registers the worker in the store's
+``workers`` table (host, pid, device) and keeps it fresh (claims and job heartbeats
+do so; an idle worker calls ``worker_heartbeat`` every third of its lease). An idle
+worker on PostgreSQL waits on LISTEN/NOTIFY (woken by a submit, release or reap) and
+looks again every ``idle_poll_seconds`` anyway, for leases that ran out; on SQLite it
+polls every ``poll_seconds``.
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
-from jobs.images import ImageStore, parse_image_key
+from jobs.images import ImageStore, NotOwned, open_image_store, parse_image_key
 from jobs.models import Claim, JobNotFound
 from jobs.store import JobStore
 from kernels.render import RenderCancelled, Renderer, RenderError
@@ -62,13 +69,16 @@ class Worker:
         image_ttl_seconds: float | None = None,
         sweep_seconds: float = 60.0,
         renderer: Renderer | None = None,
+        idle_poll_seconds: float | None = None,
     ):
         """``heartbeat_seconds``: at most one lease-extending write per this many
         seconds (default ``min(0.25, lease_seconds / 4)``); between them each tile
         makes a cheap ownership read. ``lease_seconds`` must cover the kernel build
         plus one tile. ``image_ttl_seconds``: when set, the idle worker expires
         finished images that old (and deletes orphans) every ``sweep_seconds``.
-        ``renderer``: use this one instead of opening ``device``."""
+        ``renderer``: use this one instead of opening ``device``.
+        ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
+        worker looks for work it was not told about (default ``max(2, poll_seconds)``)."""
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
         self.store = store
@@ -85,6 +95,11 @@ class Worker:
         self.shutdown_grace = float(shutdown_grace)
         self.image_ttl_seconds = image_ttl_seconds
         self.sweep_seconds = sweep_seconds
+        self.idle_poll_seconds = (
+            max(2.0, self.poll_seconds) if idle_poll_seconds is None else idle_poll_seconds
+        )
+        self._registered = False
+        self._last_beat = 0.0  # monotonic time the registry last heard from us
         self._renderer = renderer
         self._own_renderer = renderer is None
         # Stopping is plain attributes (no locks): request_stop runs in signal handlers.
@@ -139,6 +154,7 @@ class Worker:
         claim = self.store.claim(self.worker_id, self.lease_seconds)
         if claim is None:
             return False
+        self._last_beat = time.monotonic()
         self._process(claim, renderer)
         return True
 
@@ -169,7 +185,7 @@ class Worker:
                         progress=state["progress"],
                         lease_seconds=self.lease_seconds,
                     )
-                    state["last_write"] = now
+                    state["last_write"] = self._last_beat = now
                 else:
                     owned = self.store.owns(job.id, attempt)
             except SQLAlchemyError as exc:
@@ -212,6 +228,11 @@ class Worker:
         }
         try:
             key = self.images.put(job.id, attempt, result.image, metadata)
+        except NotOwned:
+            log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+            return
+        except SQLAlchemyError:
+            raise  # the database is unreachable (after retries): the lease decides
         except Exception as exc:  # disk full, OIIO error: fail the job
             log.exception("worker %s: job %s: cannot store the image", self.worker_id, job.id)
             self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
@@ -248,6 +269,7 @@ class Worker:
             errors = 0
             while not self.stopping:
                 try:
+                    self._register_or_beat()
                     worked = self.run_once()
                     errors = 0
                 except Exception:
@@ -259,10 +281,42 @@ class Worker:
                     continue
                 if not worked:
                     self._maybe_sweep()
-                    self._idle(self.poll_seconds)
+                    self._wait_for_work()
         finally:
             restore()
+            if self._registered:
+                try:
+                    self.store.worker_stopped(self.worker_id)
+                except Exception:
+                    log.exception("worker %s: cannot record the stop", self.worker_id)
             log.info("worker %s: stopped", self.worker_id)
+
+    def _register_or_beat(self) -> None:
+        """Register once; then tell the registry we are alive every third of a lease
+        (claims and job heartbeats count too)."""
+        if not self._registered:
+            self.store.register_worker(
+                self.worker_id,
+                lease_seconds=self.lease_seconds,
+                device=self.renderer.device_name,
+            )
+            self._registered = True
+            self._last_beat = time.monotonic()
+        elif time.monotonic() - self._last_beat >= self.lease_seconds / 3:
+            self.store.worker_heartbeat(self.worker_id, lease_seconds=self.lease_seconds)
+            self._last_beat = time.monotonic()
+
+    def _wait_for_work(self) -> None:
+        """Idle: on a store that notifies, until notified (or ``idle_poll_seconds``, or
+        a beat is due); else ``poll_seconds``. Wakes within 0.1 s of a stop."""
+        if not self.store.notifies:
+            self._idle(self.poll_seconds)
+            return
+        beat_due = self._last_beat + self.lease_seconds / 3
+        deadline = min(time.monotonic() + self.idle_poll_seconds, beat_due)
+        while not self.stopping and (left := deadline - time.monotonic()) > 0:
+            if self.store.wait_for_work(min(left, 0.1)):
+                return
 
     def _idle(self, seconds: float) -> None:
         """Sleep ``seconds``, waking within 0.1 s of a stop (a signal only sets a flag)."""
@@ -324,13 +378,12 @@ def sweep_images(
         if job is not None and job.image_key == key and not job.expired:
             continue  # the job's image
         # The grace covers a worker between writing its image and completing.
-        try:
-            if images.path(key).parent.stat().st_mtime > cutoff:
-                continue
-        except FileNotFoundError:
+        created = images.created(key)
+        if created is None or created > cutoff:
             continue
         images.delete(key)
         deleted += 1
+    images.prune_cache()  # this host's copies of images deleted elsewhere
     return deleted
 
 
@@ -345,8 +398,30 @@ def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
             format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
         )
     stop = kw.pop("stop", None)
-    store = JobStore(database_url)
+    store = _open_store(database_url, stop)
+    if store is None:
+        return
     try:
-        Worker(store, ImageStore(data_dir), **kw).run_forever(stop)
+        Worker(store, open_image_store(store, data_dir), **kw).run_forever(stop)
     finally:
         store.close()
+
+
+def _open_store(database_url: str, stop=None, wait_seconds: float = 120.0) -> JobStore | None:
+    """Open (and migrate) the job store, waiting up to ``wait_seconds`` for a database
+    that is not up yet (a worker started beside a PostgreSQL that is starting or
+    restarting). None if ``stop`` was set meanwhile."""
+    deadline = time.monotonic() + wait_seconds
+    delay = 0.5
+    while True:
+        try:
+            return JobStore(database_url)
+        except SQLAlchemyError as exc:
+            if time.monotonic() + delay > deadline:
+                raise
+            log.warning("cannot open the job store (%s); again in %.1f s", exc, delay)
+            if stop is not None and stop.wait(delay):
+                return None
+            if stop is None:
+                time.sleep(delay)
+            delay = min(delay * 2, 5.0)

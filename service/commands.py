@@ -236,6 +236,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         device=settings.device,
         lease_seconds=settings.lease_seconds,
         poll_seconds=settings.poll_seconds,
+        idle_poll_seconds=settings.idle_poll_seconds,
         limits=settings.scene_limits,
         tile_rows=settings.tile_rows,
         shutdown_grace=settings.shutdown_grace_seconds,

@@ -12,12 +12,12 @@ from fastapi.openapi.utils import get_openapi
 from starlette.concurrency import run_in_threadpool
 
 import service
-from jobs.images import ImageStore
+from jobs.images import DatabaseImageStore, ImageStore, open_image_store
 from jobs.store import JobStore
 from jobs.worker import sweep_images
 from kernels.scene import Scene
 from service.api.deps import AuthDep
-from service.api.routes import health, jobs, metrics
+from service.api.routes import health, jobs, metrics, workers
 from service.metrics import RenderTotals
 from service.problems import install_handlers
 from service.schemas import ProblemOut
@@ -43,6 +43,7 @@ async def _expiry_loop(app: FastAPI) -> None:
             )
             if deleted:
                 log.info("deleted %d expired or orphaned image(s)", deleted)
+            await run_in_threadpool(app.state.store.forget_workers, settings.image_ttl_seconds)
         except Exception:  # keep expiring next time; a failure here must not stop the API
             log.exception("image expiry failed")
         await asyncio.sleep(settings.expiry_interval_seconds)
@@ -83,9 +84,10 @@ def create_app(
     settings: Settings | None = None,
     *,
     store: JobStore | None = None,
-    images: ImageStore | None = None,
+    images: ImageStore | DatabaseImageStore | None = None,
 ) -> FastAPI:
-    """The API over ``settings``' job store and image directory (created if need be)."""
+    """The API over ``settings``' job store and its images: files in the data
+    directory (created if need be) for SQLite, the database for PostgreSQL."""
     settings = settings or Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     app = FastAPI(
@@ -96,12 +98,13 @@ def create_app(
     )
     app.state.settings = settings
     app.state.store = store or JobStore(settings.database)
-    app.state.images = images or ImageStore(settings.data_dir)
+    app.state.images = images or open_image_store(app.state.store, settings.data_dir)
     app.state.render_totals = RenderTotals()
 
     install_handlers(app)
     v1 = APIRouter(prefix="/v1", dependencies=[AuthDep])
     v1.include_router(jobs.router)
+    v1.include_router(workers.router)
     app.include_router(v1)
     app.include_router(health.router)
     app.include_router(metrics.router)

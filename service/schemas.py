@@ -6,7 +6,15 @@ from http import HTTPStatus
 
 from pydantic import BaseModel, Field
 
-__all__ = ["PROBLEM_REF", "JobList", "JobOut", "ProblemOut", "problem_responses"]
+__all__ = [
+    "PROBLEM_REF",
+    "JobList",
+    "JobOut",
+    "ProblemOut",
+    "WorkerList",
+    "WorkerOut",
+    "problem_responses",
+]
 
 PROBLEM_REF = "#/components/schemas/Problem"
 
@@ -43,6 +51,24 @@ class JobOut(BaseModel):
 class JobList(BaseModel):
     jobs: list[JobOut]
     next: str | None = Field(description="pass as ?cursor= for the next page; null on the last")
+
+
+class WorkerOut(BaseModel):
+    """A render worker process, as the registry knows it."""
+
+    id: str = Field(description="host:pid:random, unique per process")
+    host: str
+    pid: int
+    device: str | None = Field(description="its OpenCL device")
+    state: str = Field(description="active | lost (silent past its lease) | stopped")
+    current_job: str | None = Field(description="the job it is rendering, if any")
+    jobs_done: int = Field(description="jobs it has rendered to success")
+    started_at: str
+    last_heartbeat: str
+
+
+class WorkerList(BaseModel):
+    workers: list[WorkerOut]
 
 
 class FieldErrorOut(BaseModel):

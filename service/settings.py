@@ -30,7 +30,10 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="BRASS_", extra="ignore", frozen=True)
 
     # --- where things live
-    data_dir: Path = Field(Path("./brass-data"), description="images and the SQLite job store")
+    data_dir: Path = Field(
+        Path("./brass-data"),
+        description="the SQLite job store and images; with PostgreSQL, this host's caches only",
+    )
     database_url: str | None = Field(
         None, description="SQLAlchemy URL of the job store; default sqlite:///DATA_DIR/brass.db"
     )
@@ -58,7 +61,12 @@ class Settings(BaseSettings):
         "job is failed; set on each job when it is submitted",
     )
     poll_seconds: Annotated[float, Field(gt=0)] = Field(
-        0.1, description="how often an idle worker looks for a queued job"
+        0.1, description="how often an idle worker looks for a queued job (SQLite)"
+    )
+    idle_poll_seconds: Annotated[float, Field(gt=0)] = Field(
+        2.0,
+        description="PostgreSQL: an idle worker is woken by LISTEN/NOTIFY, and looks "
+        "anyway this often (for leases that ran out)",
     )
     device: str | None = Field(
         None, description="OpenCL device name substring; default: the best CPU device"

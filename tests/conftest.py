@@ -1,7 +1,15 @@
-"""Fixtures shared by every test package: paths and the OpenCL renderer."""
+"""Fixtures shared by every test package: paths, the OpenCL renderer, PostgreSQL.
+
+PostgreSQL tests need ``BRASS_TEST_POSTGRES_URL`` (``.ci/run`` starts a throwaway
+cluster with ``scripts/start-postgres`` and exports it). Without it they are skipped,
+with the reason, except under CI (``CI`` set), where they fail: CI must never pass by
+skipping them.
+"""
 
 from __future__ import annotations
 
+import os
+import uuid
 from pathlib import Path
 
 import pytest
@@ -22,3 +30,57 @@ def renderer():
     from kernels.render import Renderer
 
     return Renderer()
+
+
+PG_ENV = "BRASS_TEST_POSTGRES_URL"
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> str:
+    """The test PostgreSQL's URL (``postgresql+psycopg://...``); see the module docstring."""
+    url = os.environ.get(PG_ENV)
+    if not url:
+        if os.environ.get("CI"):
+            pytest.fail(
+                f"{PG_ENV} is not set: CI must start PostgreSQL (export "
+                f"{PG_ENV}=$(bash scripts/start-postgres), as .ci/run does)"
+            )
+        pytest.skip(
+            f"no PostgreSQL for this test: export {PG_ENV}=$(bash scripts/start-postgres) "
+            "to run the PostgreSQL tests"
+        )
+    return url
+
+
+@pytest.fixture(scope="session")
+def pg_admin(postgres_url):
+    """An engine on the test database, for creating and dropping test schemas."""
+    import sqlalchemy as sa
+
+    engine = sa.create_engine(postgres_url, poolclass=sa.pool.NullPool)
+    try:
+        with engine.connect() as conn:
+            conn.exec_driver_sql("SELECT 1")
+    except sa.exc.OperationalError as exc:
+        pytest.fail(f"{PG_ENV}={postgres_url} does not answer: {exc}")
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture
+def pg_schema_url(postgres_url, pg_admin):
+    """A fresh, empty schema for one test: the URL sets it as the search_path, so the
+    store migrates and uses only it. Dropped afterwards."""
+    from sqlalchemy.engine import make_url
+
+    name = f"t_{uuid.uuid4().hex[:12]}"
+    with pg_admin.begin() as conn:
+        conn.exec_driver_sql(f"CREATE SCHEMA {name}")
+    url = make_url(postgres_url).update_query_dict({"options": f"-csearch_path={name}"})
+    yield url.render_as_string(hide_password=False)
+    try:
+        with pg_admin.begin() as conn:
+            conn.exec_driver_sql("SET LOCAL lock_timeout = '10s'")
+            conn.exec_driver_sql(f"DROP SCHEMA {name} CASCADE")
+    except Exception as exc:  # a killed process's session still holds a lock: leave it
+        print(f"could not drop test schema {name}: {exc}")

@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from jobs.images import ImageStore
+from jobs.images import DatabaseImageStore, ImageStore
 from jobs.store import JobStore
 from service.problems import Problem
 from service.settings import Settings
@@ -24,13 +24,13 @@ def get_store(request: Request) -> JobStore:
     return request.app.state.store
 
 
-def get_images(request: Request) -> ImageStore:
+def get_images(request: Request) -> ImageStore | DatabaseImageStore:
     return request.app.state.images
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
-ImagesDep = Annotated[ImageStore, Depends(get_images)]
+ImagesDep = Annotated[ImageStore | DatabaseImageStore, Depends(get_images)]
 
 _bearer = HTTPBearer(
     auto_error=False,

@@ -1,8 +1,9 @@
 """Fixtures for the job tests.
 
 ``store`` is parametrised over the storage backends: every test that takes it is
-part of the contract suite each backend must pass (as huey's storage tests are).
-Only SQLite exists now; the PostgreSQL backend adds its param to ``BACKENDS``.
+part of the contract suite each backend must pass (as huey's storage tests are):
+SQLite (a file in tmp_path) and PostgreSQL (a fresh schema per test on the test
+cluster, see ``tests/conftest.py``; skipped without one, failed under CI).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import pytest
 
 from jobs.store import JobStore
 
-BACKENDS = ["sqlite"]
+BACKENDS = ["sqlite", "postgresql"]
 
 
 class FakeClock:
@@ -33,6 +34,8 @@ class FakeClock:
 def store_url(request, tmp_path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path}/data/jobs.db"
+    if request.param == "postgresql":
+        return request.getfixturevalue("pg_schema_url")
     raise AssertionError(request.param)
 
 
@@ -56,9 +59,21 @@ def data_dir(tmp_path):
 
 @pytest.fixture
 def images(data_dir):
+    """Image files under data_dir (what a worker on SQLite uses)."""
     from jobs.images import ImageStore
 
     return ImageStore(data_dir)
+
+
+@pytest.fixture
+def worker_images(store_url, data_dir):
+    """The image store a worker process on ``store_url`` uses (``open_image_store``):
+    files for SQLite, the database for PostgreSQL."""
+    from jobs.images import open_image_store
+
+    s = JobStore(store_url)
+    yield open_image_store(s, data_dir)
+    s.close()
 
 
 @pytest.fixture(scope="session")

@@ -37,7 +37,8 @@ def test_claims_from_competing_processes_never_overlap(store_url):
     store.close()
 
 
-def test_four_workers_render_200_jobs_each_exactly_once(store_url, data_dir, images):
+def test_four_workers_render_200_jobs_each_exactly_once(store_url, data_dir, worker_images):
+    images = worker_images
     store = JobStore(store_url)
     ids = [submit(store, tiny_scene(16, 16)).id for _ in range(100)]
     ctx = mp.get_context("spawn")

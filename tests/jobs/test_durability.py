@@ -46,8 +46,9 @@ def procs():
 
 
 def test_sigkill_mid_render_job_is_taken_up_and_stale_writes_refused(
-    store_url, data_dir, images, procs, slow_scene
+    store_url, data_dir, worker_images, procs, slow_scene
 ):
+    images = worker_images
     store = JobStore(store_url)
     job = submit(store, slow_scene, output_format="png")
 
@@ -83,7 +84,10 @@ def test_sigkill_mid_render_job_is_taken_up_and_stale_writes_refused(
     store.close()
 
 
-def test_sigterm_mid_render_hands_the_job_back(store_url, data_dir, images, procs, slow_scene):
+def test_sigterm_mid_render_hands_the_job_back(
+    store_url, data_dir, worker_images, procs, slow_scene
+):
+    images = worker_images
     store = JobStore(store_url)
     job = submit(store, slow_scene, max_attempts=1)
 

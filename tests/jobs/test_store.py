@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from datetime import UTC
 
@@ -476,3 +477,173 @@ def test_claims_log_counts_every_claim(store, clock):
     ]
     assert all(r.claimed_at.tzinfo is not None and r.ended_at for r in log)
     assert [r.attempt for r in store.claims(a.id)] == [ca.attempt, ca2.attempt]
+
+
+# -- the worker registry ---------------------------------------------------------------
+
+
+def test_workers_register_claim_heartbeat_and_finish(store, clock):
+    store.register_worker("w1", lease_seconds=3, device="pthread-cpu", host="render-1", pid=42)
+    (w,) = store.workers()
+    assert (w.id, w.host, w.pid, w.device, w.state) == (
+        "w1",
+        "render-1",
+        42,
+        "pthread-cpu",
+        "active",
+    )
+    assert w.current_job is None and w.jobs_done == 0 and w.started_at == clock()
+
+    a, b = submit(store), submit(store)
+    clock.advance(1)
+    claim = store.claim("w1", 3)
+    (w,) = store.workers()
+    assert w.current_job == a.id and w.last_heartbeat == clock()
+    clock.advance(2)
+    assert store.heartbeat(a.id, claim.attempt, progress=0.5, lease_seconds=3)
+    assert store.workers()[0].last_heartbeat == clock()
+    store.complete(a.id, claim.attempt, stats={}, image_key="k")
+    (w,) = store.workers()
+    assert w.current_job is None and w.jobs_done == 1
+    claim = store.claim("w1", 3)
+    store.fail(b.id, claim.attempt, error="x")
+    assert store.workers()[0].jobs_done == 1  # done means rendered to success
+    assert w.to_api() == {
+        "id": "w1", "host": "render-1", "pid": 42, "device": "pthread-cpu", "state": "active",
+        "current_job": None, "jobs_done": 1, "started_at": "2026-12-14T12:00:00.000Z",
+        "last_heartbeat": "2026-12-14T12:00:03.000Z",
+    }  # fmt: skip
+
+
+def test_a_silent_worker_is_lost_and_its_job_taken_up(store, clock):
+    store.register_worker("dead", lease_seconds=2, host="h", pid=1)
+    store.register_worker("alive", lease_seconds=2, host="h", pid=2)
+    job = submit(store)
+    store.claim("dead", 2)
+    clock.advance(1.5)
+    assert store.worker_heartbeat("alive", lease_seconds=2)
+    clock.advance(1)  # "dead" is silent past its lease; "alive" is not
+    states = {w.id: (w.state, w.current_job) for w in store.workers()}
+    assert states == {"dead": ("lost", None), "alive": ("active", None)}  # before any reap
+    claim = store.claim("alive", 2)  # reaps: the job is taken up, the worker marked lost
+    assert claim.job.id == job.id and claim.attempt == 2
+    assert {w.id: w.state for w in store.workers()} == {"dead": "lost", "alive": "active"}
+    assert [w.id for w in store.workers(state="lost")] == ["dead"]
+    # A lost worker that speaks again is active again (it was only slow).
+    assert store.worker_heartbeat("dead", lease_seconds=2)
+    assert store.workers(state="lost") == []
+
+
+def test_stopped_workers_and_forgetting_them(store, clock):
+    store.register_worker("a", lease_seconds=5, host="h", pid=1)
+    store.register_worker("b", lease_seconds=5, host="h", pid=2)
+    store.worker_stopped("a")
+    assert {w.id: w.state for w in store.workers()} == {"a": "stopped", "b": "active"}
+    assert not store.worker_heartbeat("a", lease_seconds=5)  # stopped stays stopped
+    clock.advance(100)
+    assert store.forget_workers(older_than_seconds=50) == 1  # "a" (stopped)
+    assert {w.id: w.state for w in store.workers()} == {"b": "lost"}
+    assert store.forget_workers(older_than_seconds=50) == 0  # "b" shows lost, not yet marked
+    store.reap_expired()
+    assert store.forget_workers(older_than_seconds=50) == 1
+    assert store.workers() == []
+    store.register_worker("a", lease_seconds=5, host="h2", pid=3)  # a restart re-registers
+    assert [(w.id, w.host, w.state) for w in store.workers()] == [("a", "h2", "active")]
+
+
+# -- waking idle workers, transient errors --------------------------------------------
+
+
+def test_wait_for_work_wakes_on_submit_or_polls(store_url, store):
+    other = JobStore(store_url, migrate=False)
+    try:
+        if not store.notifies:  # SQLite: sleep and tell the caller to poll
+            t0 = time.monotonic()
+            assert store.wait_for_work(0.05) is False
+            assert time.monotonic() - t0 >= 0.05
+            return
+        store.wait_for_work(0.01)  # LISTEN now
+        assert store.wait_for_work(0.05) is False  # nothing happened
+        t0 = time.monotonic()
+        submit(other)
+        assert store.wait_for_work(5.0) is True
+        assert time.monotonic() - t0 < 1.0
+        # A release and a reaped lease wake idle workers too.
+        claim = other.claim("w", 0.01)
+        other.release(claim.job.id, claim.attempt)
+        assert store.wait_for_work(5.0) is True
+        other.claim("w", 0.01)
+        time.sleep(0.05)
+        assert other.reap_expired() == 1
+        assert store.wait_for_work(5.0) is True
+    finally:
+        other.close()
+
+
+def test_transient_errors_are_retried(store, monkeypatch):
+    from sqlalchemy.exc import OperationalError
+
+    monkeypatch.setattr("jobs.store.RETRY_DELAYS", (0.01,))
+    calls = []
+
+    def flaky(retrying):
+        calls.append(retrying)
+        if len(calls) < 3:
+            raise OperationalError("SELECT 1", {}, Exception("server closed the connection"),
+                                   connection_invalidated=True)  # fmt: skip
+        return "ok"
+
+    assert store._retrying(flaky) == "ok"
+    assert calls == [False, True, True]
+    store.retry_seconds = 0.0  # no budget: the error is raised
+    calls.clear()
+    with pytest.raises(OperationalError):
+        store._retrying(flaky)
+
+    def broken(_):  # not transient: raised at once
+        raise OperationalError("SELECT 1", {}, Exception("syntax"))
+
+    if store.backend.name == "sqlite":
+        with pytest.raises(OperationalError):
+            store._retrying(broken)
+
+
+def test_a_retried_finish_whose_commit_went_through_reports_success(store, monkeypatch):
+    """The connection drops after the commit: the retry finds its own outcome."""
+    from sqlalchemy.exc import OperationalError
+
+    monkeypatch.setattr("jobs.store.RETRY_DELAYS", (0.01,))
+    job = submit(store)
+    claim = store.claim("w", LEASE)
+    real, calls = store._finish_once, []
+
+    def commit_then_drop(*args):
+        calls.append(1)
+        result = real(*args)
+        if len(calls) == 1:
+            raise OperationalError("COMMIT", {}, Exception("lost"), connection_invalidated=True)
+        return result
+
+    monkeypatch.setattr(store, "_finish_once", commit_then_drop)
+    assert store.complete(job.id, claim.attempt, stats={}, image_key="k")
+    assert len(calls) == 1  # the retry read the claims log instead of writing again
+    assert store.get(job.id).status is JobStatus.SUCCEEDED
+
+
+def test_a_retried_submit_whose_commit_went_through_keeps_one_job(store, monkeypatch):
+    from sqlalchemy.exc import OperationalError
+
+    monkeypatch.setattr("jobs.store.RETRY_DELAYS", (0.01,))
+    real_write, calls = store._write, []
+
+    @contextlib.contextmanager
+    def commit_then_drop():
+        with real_write() as conn:
+            yield conn
+        calls.append(1)
+        if len(calls) == 1:
+            raise OperationalError("COMMIT", {}, Exception("lost"), connection_invalidated=True)
+
+    monkeypatch.setattr(store, "_write", commit_then_drop)
+    job = submit(store)
+    assert store.counts()["queued"] == 1 and store.get(job.id) == job

@@ -425,3 +425,53 @@ def test_every_setting_is_documented():
     doc = (REPO / "docs" / "service.md").read_text()
     missing = [name for name in Settings.model_fields if f"`BRASS_{name.upper()}`" not in doc]
     assert not missing, f"settings not in docs/service.md: {missing}"
+
+
+# --- workers
+
+
+def test_workers_lists_the_registry(make_api):
+    api = make_api(token="s3cret")
+    ok = {"Authorization": "Bearer s3cret"}
+    assert_problem(api.get("/v1/workers"), 401)
+    assert api.get("/v1/workers", headers=ok).json() == {"workers": []}
+    store = api.app.state.store
+    store.register_worker("render-1:7:abc", lease_seconds=30, device="pthread", host="render-1", pid=7)  # fmt: skip
+    store.register_worker("render-2:8:def", lease_seconds=30, device="pthread", host="render-2", pid=8)  # fmt: skip
+    job = submit(api, headers=ok).json()
+    store.claim("render-2:8:def", 30)
+    store.worker_stopped("render-1:7:abc")
+    workers = api.get("/v1/workers", headers=ok).json()["workers"]
+    assert [w["id"] for w in workers] == ["render-2:8:def", "render-1:7:abc"]  # newest first
+    busy, stopped = workers
+    assert busy["host"] == "render-2" and busy["pid"] == 8 and busy["device"] == "pthread"
+    assert (busy["state"], busy["current_job"], busy["jobs_done"]) == ("active", job["id"], 0)
+    assert busy["last_heartbeat"].endswith("Z") and busy["started_at"].endswith("Z")
+    assert (stopped["state"], stopped["current_job"]) == ("stopped", None)
+    only = api.get("/v1/workers", params={"state": "stopped"}, headers=ok).json()["workers"]
+    assert [w["id"] for w in only] == ["render-1:7:abc"]
+    assert_problem(api.get("/v1/workers", params={"state": "asleep"}, headers=ok), 422)
+    assert "/v1/workers" in api.get("/openapi.json").json()["paths"]
+
+
+def test_on_postgresql_the_api_serves_an_image_another_host_stored(make_api, pg_schema_url, tmp_path):  # fmt: skip
+    """Images live in the database: a worker elsewhere (its own data directory)
+    stores the master, this API converts it and caches the conversion locally."""
+    import numpy as np
+
+    from jobs.images import DatabaseImageStore
+
+    api = make_api(database_url=pg_schema_url)
+    assert isinstance(api.app.state.images, DatabaseImageStore)
+    store = api.app.state.store
+    job = submit(api).json()
+    claim = store.claim("elsewhere", 30)
+    worker_images = DatabaseImageStore(store, tmp_path / "render-host")
+    key = worker_images.put(job["id"], claim.attempt, np.full((4, 5, 3), 0.5, np.float32), {})
+    assert store.complete(job["id"], claim.attempt, stats={"rays": 20}, image_key=key)
+    r = api.get(f"/v1/jobs/{job['id']}/image")
+    assert r.status_code == 200 and r.content.startswith(b"\x89PNG")
+    assert api.get(f"/v1/jobs/{job['id']}/image?format=exr").content.startswith(b"v/1\x01")
+    settings = api.app.state.settings
+    assert list((settings.data_dir / "image-cache" / "images").rglob("image.png"))
+    assert not (tmp_path / "render-host" / "image-cache" / "images" / job["id"][:2]).exists()
