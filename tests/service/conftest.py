@@ -5,6 +5,8 @@
 * ``start_server``: real ``brass serve`` subprocesses (uvicorn on 127.0.0.1, a free
   port, real worker processes) over a data directory in tmp_path.
 * ``server`` / ``http``: one such server with one worker, shared by a test module.
+* ``start_worker``: real ``brass worker`` subprocesses (for API hosts started with
+  ``--workers 0`` on a shared database).
 """
 
 from __future__ import annotations
@@ -255,6 +257,55 @@ def start_server(tmp_path) -> Iterator[Callable[..., Server]]:
         if s.proc.poll() is None:
             with contextlib.suppress(AssertionError):
                 s.stop(timeout=30)
+
+
+@dataclass
+class WorkerProc:
+    """A running ``brass worker`` subprocess."""
+
+    proc: subprocess.Popen
+    data_dir: Path
+    log: Path
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
+
+
+def launch_worker(
+    database: str, data_dir: Path, *, env: dict[str, str] | None = None
+) -> WorkerProc:
+    """Start ``brass worker --database DATABASE --data-dir DATA_DIR`` (no waiting)."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    log = data_dir.parent / f"{data_dir.name}-worker.log"
+    cmd = [sys.executable, "-m", "service", "worker", "--database", database]
+    cmd += ["--data-dir", str(data_dir)]
+    with open(log, "ab") as out:
+        proc = subprocess.Popen(
+            cmd, cwd=REPO, env=_test_env(env), stdout=out, stderr=subprocess.STDOUT
+        )
+    return WorkerProc(proc, data_dir, log)
+
+
+@pytest.fixture
+def start_worker() -> Iterator[Callable[..., WorkerProc]]:
+    """``start_worker(database, data_dir, env=None)``; every worker is stopped afterwards."""
+    workers: list[WorkerProc] = []
+
+    def start(database: str, data_dir: Path, **kw) -> WorkerProc:
+        worker = launch_worker(database, data_dir, **kw)
+        workers.append(worker)
+        return worker
+
+    yield start
+    for w in workers:
+        if w.proc.poll() is None:
+            w.proc.send_signal(signal.SIGTERM)
+    for w in workers:
+        try:
+            w.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            w.proc.kill()
+            w.proc.wait()
 
 
 @pytest.fixture(scope="module")
