@@ -315,18 +315,41 @@ class DatabaseImageStore:
         for (key,) in self.store._retrying(lambda _: self.store._all(stmt)):
             yield key
 
+    def orphans(self, created_before: float) -> list[str]:
+        """Keys of images stored before ``created_before`` (POSIX seconds) that no job
+        points at, or whose job's image has expired (one query, for the sweep)."""
+        from datetime import UTC, datetime
+
+        t, jobs = self._images, self._jobs
+        cutoff = datetime.fromtimestamp(created_before, UTC)
+        stmt = (
+            sa.select(t.c.image_key)
+            .select_from(t.outerjoin(jobs, jobs.c.id == t.c.job_id))
+            .where(
+                t.c.created_at < cutoff,
+                sa.or_(
+                    jobs.c.image_key.is_(None),
+                    jobs.c.image_key != t.c.image_key,
+                    jobs.c.expired == sa.true(),
+                ),
+            )
+        )
+        return [key for (key,) in self.store._retrying(lambda _: self.store._all(stmt))]
+
     def prune_cache(self) -> int:
         """Drop this host's cached copies of images the database no longer has (expired
         or deleted on another host); how many."""
         cached = list(self.cache.keys())
-        if not cached:
-            return 0
-        live = set(self.keys())
         pruned = 0
-        for key in cached:
-            if key not in live:
-                self.cache.delete(key)
-                pruned += 1
+        t = self._images
+        for i in range(0, len(cached), 500):
+            batch = cached[i : i + 500]
+            stmt = sa.select(t.c.image_key).where(t.c.image_key.in_(batch))
+            live = {k for (k,) in self.store._retrying(lambda _, s=stmt: self.store._all(s))}
+            for key in batch:
+                if key not in live:
+                    self.cache.delete(key)
+                    pruned += 1
         return pruned
 
 

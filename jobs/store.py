@@ -794,7 +794,15 @@ class JobStore:
         """The registry, most recently started first. A worker whose lease ran out is
         reported ``lost`` even before a reap has marked it so."""
         now = self.now()
-        stmt = sa.select(workers_t).order_by(workers_t.c.started_at.desc()).limit(limit)
+        w = workers_t.c
+        silent = sa.and_(w.state == "active", w.lease_expires_at < now)
+        stmt = sa.select(workers_t).order_by(w.started_at.desc()).limit(limit)
+        if state == "active":
+            stmt = stmt.where(w.state == "active", w.lease_expires_at >= now)
+        elif state == "lost":
+            stmt = stmt.where(sa.or_(w.state == "lost", silent))
+        elif state is not None:
+            stmt = stmt.where(w.state == state)
         records = []
         for r in self._retrying(lambda _: self._all(stmt)):
             silent = r.state == "active" and r.lease_expires_at < now
@@ -809,8 +817,7 @@ class JobStore:
                 jobs_done=r.jobs_done,
                 state="lost" if silent else r.state,
             )
-            if state is None or record.state == state:
-                records.append(record)
+            records.append(record)
         return records
 
     def forget_workers(self, older_than_seconds: float) -> int:

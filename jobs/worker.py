@@ -37,7 +37,13 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
-from jobs.images import ImageStore, NotOwned, open_image_store, parse_image_key
+from jobs.images import (
+    DatabaseImageStore,
+    ImageStore,
+    NotOwned,
+    open_image_store,
+    parse_image_key,
+)
 from jobs.models import Claim, JobNotFound
 from jobs.store import JobStore
 from kernels.render import RenderCancelled, Renderer, RenderError
@@ -358,7 +364,11 @@ class Worker:
 
 
 def sweep_images(
-    store: JobStore, images: ImageStore, older_than_seconds: float, *, orphan_grace: float = 3600
+    store: JobStore,
+    images: ImageStore | DatabaseImageStore,
+    older_than_seconds: float,
+    *,
+    orphan_grace: float = 3600,
 ) -> int:
     """Expire finished images older than ``older_than_seconds`` and delete their
     files; also delete files no job points at (an attempt that wrote its image and
@@ -369,6 +379,12 @@ def sweep_images(
         images.delete(key)
         deleted += 1
     cutoff = time.time() - orphan_grace
+    if isinstance(images, DatabaseImageStore):  # the same test, in one query
+        for key in images.orphans(cutoff):
+            images.delete(key)
+            deleted += 1
+        images.prune_cache()  # this host's copies of images deleted elsewhere
+        return deleted
     for key in list(images.keys()):
         job_id, _ = parse_image_key(key)
         try:
@@ -383,7 +399,6 @@ def sweep_images(
             continue
         images.delete(key)
         deleted += 1
-    images.prune_cache()  # this host's copies of images deleted elsewhere
     return deleted
 
 
