@@ -24,20 +24,35 @@ def _fail(code: int, message: str) -> int:
     return code
 
 
+class UsageError(Exception):
+    """A bad argument: ``main`` prints it and exits 2."""
+
+
+def output_format(path: str) -> str:
+    """The image format named by ``-o PATH``'s extension."""
+    from kernels.image import format_from_path
+
+    try:
+        return format_from_path(path)
+    except ValueError as exc:
+        raise UsageError(f"-o {path}: {exc}") from None
+
+
+def read_scene_file(path: str) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise UsageError(f"cannot read {path}: {exc.strerror}") from None
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     """Render a scene file locally and write the image."""
-    from kernels.image import format_from_path, write_image
+    from kernels.image import write_image
     from kernels.render import Renderer, RenderError
     from kernels.scene import SceneError, parse_scene
 
-    try:
-        fmt = format_from_path(args.output)
-    except ValueError as exc:
-        return _fail(EXIT_USAGE, f"-o {args.output}: {exc}")
-    try:
-        data = Path(args.scene).read_bytes()
-    except OSError as exc:
-        return _fail(EXIT_USAGE, f"cannot read {args.scene}: {exc.strerror}")
+    fmt = output_format(args.output)
+    data = read_scene_file(args.scene)
     try:
         scene = parse_scene(data)
     except SceneError as exc:
@@ -166,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
         from service.settings import Settings
 
         args.device = Settings().device
-    return args.func(args)
+    try:
+        return args.func(args)
+    except UsageError as exc:
+        return _fail(EXIT_USAGE, str(exc))
 
 
 if __name__ == "__main__":

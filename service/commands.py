@@ -21,7 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-from service.cli import EXIT_FAILED, EXIT_OK, EXIT_USAGE, _fail
+from service.cli import EXIT_FAILED, EXIT_OK, EXIT_USAGE, _fail, output_format, read_scene_file
 
 log = logging.getLogger("brass.serve")
 
@@ -346,18 +346,8 @@ def wait_for(client, job: dict, *, interval: float = 0.2, bar: ProgressBar | Non
 
 def cmd_submit(args: argparse.Namespace) -> int:
     """Submit a scene to a Brass server; with --wait or -o, wait and save the image."""
-    from kernels.image import format_from_path
-
-    fmt = None
-    if args.output:
-        try:
-            fmt = format_from_path(args.output)
-        except ValueError as exc:
-            return _fail(EXIT_USAGE, f"-o {args.output}: {exc}")
-    try:
-        body = Path(args.scene).read_bytes()
-    except OSError as exc:
-        return _fail(EXIT_USAGE, f"cannot read {args.scene}: {exc.strerror}")
+    fmt = output_format(args.output) if args.output else None
+    body = read_scene_file(args.scene)
     headers = {"Content-Type": "application/json"}
     if args.idempotency_key:
         headers["Idempotency-Key"] = args.idempotency_key

@@ -35,6 +35,25 @@ typedef float4 real4;
 #define REAL_MIN FLT_MIN
 #endif
 
+// A generic build leaves depth, samples and shadows to the kernel's
+// arguments (named max_depth, spp_k and shadows in every kernel); a
+// specialised one fixes them, so the compiler folds them away.
+#ifdef MAX_DEPTH
+#define DEPTH_LIMIT MAX_DEPTH
+#else
+#define DEPTH_LIMIT max_depth
+#endif
+#ifdef SPP_K
+#define GRID SPP_K
+#else
+#define GRID spp_k
+#endif
+#ifdef SHADOWS
+#define CAST_SHADOWS SHADOWS
+#else
+#define CAST_SHADOWS shadows
+#endif
+
 // Kinds of primitive, for the hit record.
 #define KIND_NONE 0
 #define KIND_SPHERE 1

@@ -16,24 +16,6 @@
 
 #include "brass.h"
 
-// A generic build leaves depth, samples and shadows to the kernel's
-// arguments; a specialised one fixes them, so the compiler folds them away.
-#ifdef MAX_DEPTH
-#define DEPTH_LIMIT MAX_DEPTH
-#else
-#define DEPTH_LIMIT max_depth
-#endif
-#ifdef SPP_K
-#define GRID SPP_K
-#else
-#define GRID spp_k
-#endif
-#ifdef SHADOWS
-#define CAST_SHADOWS SHADOWS
-#else
-#define CAST_SHADOWS shadows
-#endif
-
 typedef struct {
     global const real4 *spheres;
     global const int *sphere_mat;

@@ -19,24 +19,6 @@
 
 #include "packet.h"
 
-// A generic build leaves depth, samples and shadows to the kernel's
-// arguments; a specialised one fixes them, so the compiler folds them away.
-#ifdef MAX_DEPTH
-#define DEPTH_LIMIT MAX_DEPTH
-#else
-#define DEPTH_LIMIT max_depth
-#endif
-#ifdef SPP_K
-#define GRID SPP_K
-#else
-#define GRID spp_k
-#endif
-#ifdef SHADOWS
-#define CAST_SHADOWS SHADOWS
-#else
-#define CAST_SHADOWS shadows
-#endif
-
 #define BVH_STACK 64
 #define BVH_LEAF 4  // kernels/bvh.py LEAF_SIZE: at most this many primitives make one leaf
 
