@@ -106,7 +106,7 @@ class TileCounter:
         return self.inner.render(scene, progress=on_tile, cancelled=cancelled, tile_rows=tile_rows)
 
 
-def wait_for(predicate, timeout: float = 30.0, interval: float = 0.02):
+def wait_for(predicate, timeout: float = 30.0, interval: float = 0.02, what: str | None = None):
     """Poll ``predicate`` until it returns something truthy; that value."""
     deadline = time.monotonic() + timeout
     while True:
@@ -114,5 +114,5 @@ def wait_for(predicate, timeout: float = 30.0, interval: float = 0.02):
         if value:
             return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {predicate}")
+            raise AssertionError(f"timed out after {timeout} s waiting for {what or predicate}")
         time.sleep(interval)

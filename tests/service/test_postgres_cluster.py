@@ -17,7 +17,7 @@ import sqlalchemy as sa
 
 from jobs.store import JobStore
 from kernels.image import read_image
-from tests.jobs.helpers import tiny_scene
+from tests.jobs.helpers import tiny_scene, wait_for
 from tests.service.conftest import JSON
 
 JOBS = 300
@@ -28,17 +28,6 @@ def scene(i: int) -> dict:
     doc = tiny_scene(16, 16)
     doc["lights"][0]["position"] = [3 - (i % 7), 3, 3]
     return doc
-
-
-def wait_until(predicate, timeout: float, what: str, interval: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
 
 
 def workers_by_state(client) -> dict[str, list[dict]]:
@@ -56,9 +45,10 @@ def test_two_apis_three_workers_300_jobs_each_image_from_the_other_api(
     apis = [start_server(tmp_path / f"api-{n}", workers=0, args=db) for n in "ab"]
     clients = [api.client() for api in apis]
     workers = [start_worker(pg_schema_url, tmp_path / f"render-{i}") for i in range(3)]
-    wait_until(
-        lambda: len(workers_by_state(clients[0]).get("active", [])) == 3, 60, "3 active workers"
-    )
+    wait_for(
+        lambda: len(workers_by_state(clients[0]).get("active", [])) == 3, 60,
+        what="3 active workers", interval=0.1,
+    )  # fmt: skip
 
     # 300 jobs, half through each API, from 4 client threads.
     def post(i: int) -> tuple[str, int]:
@@ -75,7 +65,7 @@ def test_two_apis_three_workers_300_jobs_each_image_from_the_other_api(
         page = clients[1].get("/v1/jobs", params={"status": "succeeded", "limit": 500}).json()
         return len(page["jobs"]) == JOBS
 
-    wait_until(all_succeeded, 120, f"{JOBS} jobs to succeed", interval=0.25)
+    wait_for(all_succeeded, 120, interval=0.25, what=f"{JOBS} jobs to succeed")
     elapsed = time.monotonic() - t0
     print(
         f"\n{JOBS} jobs through 2 APIs on 3 workers: {elapsed:.1f} s, {JOBS / elapsed:.0f} jobs/s"
@@ -131,10 +121,10 @@ def test_two_apis_three_workers_300_jobs_each_image_from_the_other_api(
     assert workers[0].proc.wait(30) == 0
     os.kill(workers[1].proc.pid, signal.SIGKILL)
     workers[1].proc.wait(10)
-    states = wait_until(
+    states = wait_for(
         lambda: (s := workers_by_state(clients[0])) and len(s.get("lost", [])) == 1 and s,
         15,
-        "the killed worker to be lost",
+        what="the killed worker to be lost",
     )
     assert [w["pid"] for w in states["stopped"]] == [workers[0].proc.pid]
     assert [w["pid"] for w in states["lost"]] == [workers[1].proc.pid]
