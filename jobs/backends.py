@@ -18,24 +18,37 @@ rows a claim or a reap is about to change, and how to serialise migrations.
   (a restarted server, a dropped connection) are *transient*: the store retries
   them (:meth:`Backend.is_transient`).
 
-SQLite has no notifications: an idle worker polls (``poll_seconds``, 0.1 s), which
-costs well under a millisecond a look.
+SQLite has no notifications, so the SQLite backend makes its own, for the processes
+of one host (a SQLite file cannot be shared further): each idle worker binds a Unix
+datagram socket in a directory named after the database file, and a transaction that
+makes a job claimable sends one byte to each (:class:`SocketListener`). A small job
+then starts within milliseconds instead of after the idle poll.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import socket
+import tempfile
 import time
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection, Engine, make_url
 
-__all__ = ["Backend", "PgListener", "PostgresBackend", "SQLiteBackend", "backend_for"]
+__all__ = [
+    "Backend",
+    "PgListener",
+    "PostgresBackend",
+    "SQLiteBackend",
+    "SocketListener",
+    "backend_for",
+]
 
 log = logging.getLogger("brass.store")
 
@@ -77,9 +90,14 @@ class Backend:
     def notify_submitted(self, conn: Connection) -> None:
         """Called in a transaction that made a job claimable (submit, release, reap)."""
 
-    def listener(self) -> PgListener | None:
+    def listener(self) -> PgListener | SocketListener | None:
         """What an idle worker waits on for :meth:`notify_submitted`; None: poll."""
         return None
+
+    @property
+    def notifies(self) -> bool:
+        """Does :meth:`listener` give wake-ups (else an idle worker must poll)?"""
+        return False
 
     def is_transient(self, exc: BaseException) -> bool:
         """Is ``exc`` (a SQLAlchemy error) worth retrying: a lost or refused connection."""
@@ -125,6 +143,29 @@ class SQLiteBackend(Backend):
     def share_rows(self, stmt: sa.Select) -> sa.Select:
         return stmt
 
+    def _wake_dir(self) -> Path | None:
+        database = self.url.database
+        if not database or database == ":memory:" or database.startswith("file:"):
+            return None
+        # AF_UNIX paths are limited to 108 bytes: a short directory keyed by the file
+        key = hashlib.sha256(str(Path(database).resolve()).encode()).hexdigest()[:16]
+        return Path(tempfile.gettempdir()) / f"brass-wake-{key}"
+
+    @property
+    def notifies(self) -> bool:
+        return self._wake_dir() is not None
+
+    def notify_submitted(self, conn: Connection) -> None:
+        # NOTE: sent inside the write transaction; a woken worker's claim waits for
+        # its commit on SQLite's write lock (busy timeout), so the job is there
+        directory = self._wake_dir()
+        if directory is not None:
+            SocketListener.wake_all(directory)
+
+    def listener(self) -> SocketListener | None:
+        directory = self._wake_dir()
+        return SocketListener(directory) if directory is not None else None
+
 
 class PostgresBackend(Backend):
     name = "postgresql"
@@ -151,6 +192,10 @@ class PostgresBackend(Backend):
 
     def listener(self) -> PgListener:
         return PgListener(self.conninfo())
+
+    @property
+    def notifies(self) -> bool:
+        return True
 
     def conninfo(self) -> str:
         """The URL as libpq (psycopg) takes it: ``postgresql://user@host:port/db?...``."""
@@ -231,6 +276,60 @@ class PgListener:
             with contextlib.suppress(Exception):
                 self._conn.close()
             self._conn = None
+
+
+class SocketListener:
+    """Wake-ups between the processes of one host: a Unix datagram socket per idle
+    worker in ``directory``; :meth:`wake_all` sends each one byte.
+
+    :meth:`wait` returns True when woken, False after ``timeout`` seconds. A socket
+    left by a killed process refuses the byte and is removed by the next sender.
+    """
+
+    def __init__(self, directory: Path):
+        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        self.path = directory / f"{os.getpid()}-{uuid.uuid4().hex[:8]}.sock"
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.bind(str(self.path))
+
+    @staticmethod
+    def wake_all(directory: Path) -> None:
+        try:
+            paths = list(directory.glob("*.sock"))
+        except OSError:
+            return
+        if not paths:
+            return
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.setblocking(False)
+            for path in paths:
+                try:
+                    s.sendto(b"!", str(path))
+                except (ConnectionRefusedError, FileNotFoundError):
+                    with contextlib.suppress(OSError):
+                        path.unlink()  # its process is gone
+                except OSError:
+                    pass  # a full queue: that worker is awake already
+
+    def wait(self, timeout: float) -> bool:
+        self._sock.settimeout(max(timeout, 0.0001))
+        try:
+            self._sock.recv(64)
+        except TimeoutError:
+            return False
+        # Several submissions wake us once: drain what is already here
+        self._sock.setblocking(False)
+        with contextlib.suppress(BlockingIOError):
+            while self._sock.recv(64):
+                pass
+        return True
+
+    def close(self) -> None:
+        self._sock.close()
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+        with contextlib.suppress(OSError):
+            self.path.parent.rmdir()  # the last listener out tidies up
 
 
 def backend_for(url: str) -> Backend:

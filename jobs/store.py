@@ -715,9 +715,10 @@ class JobStore:
     # -- waiting for work ------------------------------------------------------------
 
     def wait_for_work(self, timeout: float) -> bool:
-        """Block up to ``timeout`` seconds for a job to become claimable. On PostgreSQL,
-        LISTEN: True as soon as a submit, release or reap is notified. On SQLite (no
-        notifications), sleep and return False: the caller polls."""
+        """Block up to ``timeout`` seconds for a job to become claimable: True as soon
+        as a submit, release or reap is notified (PostgreSQL: LISTEN; a SQLite file:
+        a wake-up socket, see :class:`jobs.backends.SocketListener`). Where neither
+        exists (an in-memory SQLite), sleep and return False: the caller polls."""
         if self._listener is None:
             self._listener = self.backend.listener()
             if self._listener is None:
@@ -728,7 +729,7 @@ class JobStore:
     @property
     def notifies(self) -> bool:
         """Does :meth:`wait_for_work` wake on new work (else an idle worker must poll)?"""
-        return self.backend.name == "postgresql"
+        return self.backend.notifies
 
     # -- the worker registry -----------------------------------------------------------
 
