@@ -155,12 +155,21 @@ class SQLiteBackend(Backend):
     def notifies(self) -> bool:
         return self._wake_dir() is not None
 
+    _WAKE = "brass_wake"
+
+    @contextlib.contextmanager
+    def write(self, engine: Engine) -> Iterator[Connection]:
+        with super().write(engine) as conn:
+            yield conn
+            wake = conn.get_execution_options().get(self._WAKE, False)
+        # Wake after the commit: a worker woken inside the transaction would find the
+        # write lock held and sleep in SQLite's busy handler (milliseconds at a time)
+        if wake:
+            SocketListener.wake_all(self._wake_dir())
+
     def notify_submitted(self, conn: Connection) -> None:
-        # NOTE: sent inside the write transaction; a woken worker's claim waits for
-        # its commit on SQLite's write lock (busy timeout), so the job is there
-        directory = self._wake_dir()
-        if directory is not None:
-            SocketListener.wake_all(directory)
+        if self._wake_dir() is not None:
+            conn.execution_options(**{self._WAKE: True})
 
     def listener(self) -> SocketListener | None:
         directory = self._wake_dir()
