@@ -20,9 +20,10 @@ a fresh OpenCL context and goes on with the next job.
 Registry and waiting: :meth:`Worker.run_forever` registers the worker in the store's
 ``workers`` table (host, pid, device) and keeps it fresh (claims and job heartbeats
 do so; an idle worker calls ``worker_heartbeat`` every third of its lease). An idle
-worker on PostgreSQL waits on LISTEN/NOTIFY (woken by a submit, release or reap) and
-looks again every ``idle_poll_seconds`` anyway, for leases that ran out; on SQLite it
-polls every ``poll_seconds``.
+worker waits to be woken by a submit, release or reap (PostgreSQL: LISTEN/NOTIFY; a
+SQLite file: a wake-up socket, :class:`jobs.backends.SocketListener`) and looks again
+every ``idle_poll_seconds`` anyway, for leases that ran out; where nothing wakes it
+(an in-memory SQLite) it polls every ``poll_seconds``.
 """
 
 from __future__ import annotations

@@ -61,12 +61,15 @@ class Settings(BaseSettings):
         "job is failed; set on each job when it is submitted",
     )
     poll_seconds: Annotated[float, Field(gt=0)] = Field(
-        0.1, description="how often an idle worker looks for a queued job (SQLite)"
+        0.1,
+        description="how often an idle worker looks for a queued job where nothing wakes "
+        "it (an in-memory SQLite); also the first backoff after an error",
     )
     idle_poll_seconds: Annotated[float, Field(gt=0)] = Field(
         2.0,
-        description="PostgreSQL: an idle worker is woken by LISTEN/NOTIFY, and looks "
-        "anyway this often (for leases that ran out)",
+        description="an idle worker is woken at once by a submit (PostgreSQL: "
+        "LISTEN/NOTIFY; a SQLite file: a wake-up socket per worker), and looks anyway "
+        "this often (for leases that ran out)",
     )
     device: str | None = Field(
         None, description="OpenCL device name substring; default: the best CPU device"
