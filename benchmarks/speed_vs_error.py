@@ -125,6 +125,7 @@ def plot(rows: list[dict], scenes: list[str], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     markers = {"fp32 naive": "x", "fp32 robust": "o", "fp32 fast-math": "^", "fp64": "s",
                "fp32 generic": "D"}  # fmt: skip
@@ -146,6 +147,8 @@ def plot(rows: list[dict], scenes: list[str], path: Path) -> None:
                         markerfacecolor="none", markeredgecolor="black", linewidth=0.6)  # fmt: skip
         ax.set_xscale("log")
         ax.set_yscale("log")
+        # Minor-tick labels crowd a panel that spans less than a decade
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(scene, fontsize=10)
         ax.set_xlabel("kernel time (ms, median)")
         ax.grid(True, which="both", linewidth=0.3)
