@@ -54,6 +54,14 @@ typedef float4 real4;
 #define CAST_SHADOWS shadows
 #endif
 
+// The light loop's bound: a scene with at most one light (MANY_LIGHTS 0)
+// gets a loop of at most one trip, which the compiler unrolls away.
+#if MANY_LIGHTS
+#define LIGHT_COUNT(n) (n)
+#else
+#define LIGHT_COUNT(n) min((n), 1)
+#endif
+
 // Kinds of primitive, for the hit record.
 #define KIND_NONE 0
 #define KIND_SPHERE 1

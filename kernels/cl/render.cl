@@ -150,11 +150,7 @@ inline real3 trace(const Geometry *g, global const real4 *materials, global cons
 
         // Sum the ambient term and each visible light's diffuse and specular terms
         real3 shade = ambient * ka_n.xyz;
-#if MANY_LIGHTS
-        for (int li = 0; li < n_lights; ++li) {
-#else
-        for (int li = 0; li < min(n_lights, 1); ++li) {
-#endif
+        for (int li = 0; li < LIGHT_COUNT(n_lights); ++li) {
             real4 lp = lights[2 * li];
             real3 intensity = lights[2 * li + 1].xyz;
             real3 to_light = lp.w != R(0) ? lp.xyz - p : lp.xyz;

@@ -273,11 +273,7 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
 
         // Sum the ambient term and each visible light's diffuse and specular terms
         v3 shade = v3_make(ambient.x * s.ka_r, ambient.y * s.ka_g, ambient.z * s.ka_b);
-#if MANY_LIGHTS
-        for (int li = 0; li < n_lights; ++li) {
-#else
-        for (int li = 0; li < min(n_lights, 1); ++li) {
-#endif
+        for (int li = 0; li < LIGHT_COUNT(n_lights); ++li) {
             real4 lp = lights[2 * li];
             real3 intensity = lights[2 * li + 1].xyz;
             int is_point = lp.w != R(0);
