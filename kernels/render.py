@@ -233,7 +233,7 @@ def device_scene(packed: Packed, real, *, packet: bool) -> DeviceScene:
     return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t)
 
 
-def scene_features(scene: Scene, packed: Packed | None = None, *, robust: bool = True) -> Features:
+def scene_features(scene: Scene, *, robust: bool = True) -> Features:
     """The kernel variant ``scene`` needs: what it lacks is compiled out."""
     kinds = {type(o) for o in scene.objects}
     return Features(
@@ -286,7 +286,7 @@ class Renderer:
 
     def _prepare(self, scene: Scene, robust: bool, features: Features | None, extra_options):
         packed = pack_scene(scene, camera_relative=robust)
-        feats = features or scene_features(scene, packed, robust=robust)
+        feats = features or scene_features(scene, robust=robust)
         try:
             program, built = build_program(self.context, feats, extra_options=extra_options)
         except cl.Error as exc:
