@@ -96,7 +96,8 @@ _ALIASES = {"jpeg": "jpg", "tif": "tiff", "openexr": "exr"}
 _SUPPORTED_TEXT = ", ".join(_EXTENSIONS)
 
 
-def _normalize_format(format: str) -> str:
+def normalize_format(format: str) -> str:
+    """The format key ("png", "jpg", "exr", "tiff") for a name or alias ("tif", "jpeg", ".png")."""
     if not isinstance(format, str):
         raise ValueError(f"image format must be a string, got {format!r}")
     key = format.lower().lstrip(".")
@@ -104,6 +105,15 @@ def _normalize_format(format: str) -> str:
     if key not in FORMATS:
         raise ValueError(f"unsupported image format {format!r}; supported: {', '.join(FORMATS)}")
     return key
+
+
+def check_quantization(mode: str) -> str:
+    """``mode`` if it is one of QUANTIZATION_MODES, else a ValueError naming them."""
+    if mode not in QUANTIZATION_MODES:
+        raise ValueError(
+            f"unknown quantization mode {mode!r}; expected one of {QUANTIZATION_MODES}"
+        )
+    return mode
 
 
 def format_from_path(path: str | os.PathLike) -> str:
@@ -138,10 +148,7 @@ def quantize(image: np.ndarray, mode: str = "round") -> np.ndarray:
     NaN -> 0 in both modes.
     """
     image = _check_image(image)
-    if mode not in QUANTIZATION_MODES:
-        raise ValueError(
-            f"unknown quantization mode {mode!r}; expected one of {QUANTIZATION_MODES}"
-        )
+    check_quantization(mode)
     # clamp(v, 0, 1) * 255 equals min(255, 255 * v) for v >= 0, so both modes clamp
     # first (no overflow for huge values); clip keeps NaN, which becomes 0.
     # NOTE: float64, in place: 255 * a float32 is exact in float64, so the rounding
@@ -224,13 +231,10 @@ def write_image(
     for which metadata each format keeps.
     """
     path = os.fspath(path)
-    fmt = _normalize_format(format) if format is not None else format_from_path(path)
+    fmt = normalize_format(format) if format is not None else format_from_path(path)
     image = _check_image(image)
     metadata = _check_metadata(metadata)
-    if quantization not in QUANTIZATION_MODES:
-        raise ValueError(
-            f"unknown quantization mode {quantization!r}; expected one of {QUANTIZATION_MODES}"
-        )
+    check_quantization(quantization)
 
     directory, name = os.path.split(os.path.abspath(path))
     # Same directory (so os.replace is atomic), hidden, and with the format's
@@ -258,13 +262,10 @@ def encode_image(
     quantization: str = "round",
 ) -> bytes:
     """The bytes of ``image`` encoded as a ``format`` file (same rules as write_image)."""
-    fmt = _normalize_format(format)
+    fmt = normalize_format(format)
     image = _check_image(image)
     metadata = _check_metadata(metadata)
-    if quantization not in QUANTIZATION_MODES:
-        raise ValueError(
-            f"unknown quantization mode {quantization!r}; expected one of {QUANTIZATION_MODES}"
-        )
+    check_quantization(quantization)
     # The Python binding has no in-memory IOProxy: go through a private temp dir.
     with tempfile.TemporaryDirectory(prefix="brass-encode-") as tmpdir:
         path = os.path.join(tmpdir, "image" + FORMATS[fmt].extension)
@@ -321,14 +322,14 @@ def read_image(
     """
     if isinstance(path_or_bytes, bytes | bytearray | memoryview):
         data = bytes(path_or_bytes)
-        fmt = _normalize_format(format) if format is not None else _sniff_format(data)
+        fmt = normalize_format(format) if format is not None else _sniff_format(data)
         with tempfile.TemporaryDirectory(prefix="brass-decode-") as tmpdir:
             path = os.path.join(tmpdir, "image" + FORMATS[fmt].extension)
             with open(path, "wb") as f:
                 f.write(data)
             return _read_file(path, fmt)
     path = os.fspath(path_or_bytes)
-    fmt = _normalize_format(format) if format is not None else format_from_path(path)
+    fmt = normalize_format(format) if format is not None else format_from_path(path)
     if not os.path.exists(path):
         raise FileNotFoundError(path)
     return _read_file(path, fmt)
