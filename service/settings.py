@@ -1,15 +1,23 @@
 """The service's settings: one class, read from ``BRASS_*`` environment variables.
 
+This class is the one place every default lives: the API, ``brass worker``, the
+worker supervisor of ``brass serve`` and the client commands all read it (the scene
+limits' defaults are :class:`kernels.scene.SceneLimits`', so the renderer and the
+service cannot disagree).  To add a setting, add one annotated field with its
+default and a ``description`` (``docs/service.md`` lists them).
+
 Command-line flags (``brass serve --port ...``) override the environment: they are
 passed to :class:`Settings` as keyword arguments, which pydantic-settings ranks above
 environment variables.  The API process reads its settings once (``create_app``
 receives them); worker processes started by ``brass serve`` get the resolved values
-through their environment.
+through their environment (:meth:`Settings.worker_environment`), never on their
+command line, where ``ps`` would show the database password and the token.
 """
 
 from __future__ import annotations
 
 import ipaddress
+import json
 from functools import cached_property
 from pathlib import Path
 from typing import Annotated
@@ -22,6 +30,7 @@ from kernels.scene import SceneLimits
 __all__ = ["Settings", "is_loopback"]
 
 MiB = 1 << 20
+_SCENE_DEFAULTS = SceneLimits()
 
 
 class Settings(BaseSettings):
@@ -45,6 +54,10 @@ class Settings(BaseSettings):
     )
     token: SecretStr | None = Field(
         None, description="bearer token every /v1 call must carry; none: no auth, loopback only"
+    )
+    token_file: Path | None = Field(
+        None,
+        description="a file holding the token (its first line); used when `token` is not set",
     )
     insecure_bind: bool = Field(False, description="allow a non-loopback --host without a token")
 
@@ -83,6 +96,11 @@ class Settings(BaseSettings):
         20.0,
         description="on SIGTERM, how long a worker may go on with its job before it hands it back",
     )
+    heartbeat_seconds: Annotated[float, Field(gt=0)] | None = Field(
+        None,
+        description="at most one lease-extending write per this many seconds; "
+        "default: min(0.25, lease_seconds / 4)",
+    )
 
     # --- images
     image_ttl_seconds: Annotated[float, Field(gt=0)] = Field(
@@ -97,16 +115,18 @@ class Settings(BaseSettings):
         16 * MiB, description="largest scene document accepted (413 beyond)"
     )
     max_pixel_samples: Annotated[int, Field(ge=1)] = Field(
-        1 << 27, description="width × height × samples_per_pixel (422 beyond)"
+        _SCENE_DEFAULTS.max_pixel_samples,
+        description="width × height × samples_per_pixel (422 beyond)",
     )
     max_primitives: Annotated[int, Field(ge=1)] = Field(
-        100_000, description="spheres + planes + triangles + mesh faces (422 beyond)"
+        _SCENE_DEFAULTS.max_primitives,
+        description="spheres + planes + triangles + mesh faces (422 beyond)",
     )
     max_lights: Annotated[int, Field(ge=0)] = Field(
-        64, description="lights in a scene (422 beyond)"
+        _SCENE_DEFAULTS.max_lights, description="lights in a scene (422 beyond)"
     )
     max_materials: Annotated[int, Field(ge=0)] = Field(
-        1024, description="materials a scene defines (422 beyond)"
+        _SCENE_DEFAULTS.max_materials, description="materials a scene defines (422 beyond)"
     )
     max_queue: Annotated[int, Field(ge=1)] = Field(
         1000, description="queued jobs beyond which a submission is refused (429)"
@@ -134,9 +154,42 @@ class Settings(BaseSettings):
             max_materials=self.max_materials,
         )
 
-    @property
+    @cached_property
     def token_value(self) -> str | None:
-        return self.token.get_secret_value() if self.token else None
+        """The token: ``token``, else the first line of ``token_file``.
+
+        Raises ``ValueError`` naming the setting when the file cannot be read or is empty."""
+        if self.token:
+            return self.token.get_secret_value()
+        if self.token_file is None:
+            return None
+        try:
+            lines = self.token_file.read_text().splitlines()
+        except OSError as exc:
+            raise ValueError(
+                f"token_file: cannot read {self.token_file}: {exc.strerror} "
+                "(set BRASS_TOKEN_FILE or --token-file to a readable file)"
+            ) from None
+        token = lines[0].strip() if lines else ""
+        if not token:
+            raise ValueError(f"token_file: {self.token_file} is empty (write the token in it)")
+        return token
+
+    def worker_environment(self) -> dict[str, str]:
+        """``BRASS_*`` variables that give a child ``brass worker`` these settings.
+
+        The database URL (with its password) travels here, in the environment, which
+        only the same user can read, not on the command line, which ``ps`` shows to
+        everyone. Workers do not need the API token, so it is left out."""
+        values = self.model_dump(mode="json", exclude={"token", "token_file"})
+        env = {
+            # Lists and objects as JSON, which is how pydantic-settings reads them back.
+            f"BRASS_{name.upper()}": json.dumps(v) if isinstance(v, (list, dict)) else str(v)
+            for name, v in values.items()
+            if v is not None
+        }
+        env["BRASS_DATABASE_URL"] = self.database
+        return env
 
     def check_bind(self) -> None:
         """Refuse to listen beyond loopback without a token (unless told to)."""

@@ -14,13 +14,15 @@ import pytest
 from kernels.image import read_image
 from kernels.render import Renderer
 from kernels.scene import parse_scene
-from tests.conftest import EXAMPLES
+from tests.conftest import EXAMPLES, ROOT
 
 
 def brass(*args, env=None, cwd=None):
+    """``brass ARGS`` from ``cwd`` (the package is not installed: it is found on PYTHONPATH)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
     return subprocess.run(
         [sys.executable, "-m", "service.cli", *args],
-        capture_output=True, text=True, env={**os.environ, **(env or {})}, cwd=cwd, timeout=120,
+        capture_output=True, text=True, env=env, cwd=cwd, timeout=120,
     )  # fmt: skip
 
 

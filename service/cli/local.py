@@ -1,12 +1,8 @@
-"""The ``brass`` command line.
+"""``brass render``, ``brass devices``, ``brass schema``: the renderer on this machine.
 
-``brass render SCENE.json -o OUT.png`` renders locally; ``brass devices``
-lists the OpenCL devices; ``brass schema`` prints the scene document's JSON
-Schema.  The service's commands (``serve``, ``worker``, ``submit``, ``jobs``)
-are registered from :mod:`service.commands`.
-
-Exit codes: 0 success, 1 a failed render or an unreachable device,
-2 a bad scene or bad arguments (with the field paths, never a traceback).
+Nothing here needs the job store or the server. ``--device`` falls back to the
+``BRASS_DEVICE`` setting (read through :func:`service.cli.common.load_settings`, so a
+bad ``BRASS_*`` value exits 2 naming it).
 """
 
 from __future__ import annotations
@@ -14,35 +10,24 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+from service.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    fail,
+    load_settings,
+    output_format,
+    positive_int,
+    read_scene_file,
+)
 
-
-def _fail(code: int, message: str) -> int:
-    print(f"brass: {message}", file=sys.stderr)
-    return code
-
-
-class UsageError(Exception):
-    """A bad argument: ``main`` prints it and exits 2."""
-
-
-def output_format(path: str) -> str:
-    """The image format named by ``-o PATH``'s extension."""
-    from kernels.image import format_from_path
-
-    try:
-        return format_from_path(path)
-    except ValueError as exc:
-        raise UsageError(f"-o {path}: {exc}") from None
+__all__ = ["register"]
 
 
-def read_scene_file(path: str) -> bytes:
-    try:
-        return Path(path).read_bytes()
-    except OSError as exc:
-        raise UsageError(f"cannot read {path}: {exc.strerror}") from None
+def _device(args: argparse.Namespace) -> str | None:
+    """``--device``, else the ``BRASS_DEVICE`` setting."""
+    return args.device if args.device is not None else load_settings().device
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -57,11 +42,11 @@ def cmd_render(args: argparse.Namespace) -> int:
         scene = parse_scene(data)
     except SceneError as exc:
         lines = "\n".join(f"  {e}" for e in exc.errors)
-        return _fail(EXIT_USAGE, f"{args.scene} is not a valid scene:\n{lines}")
+        return fail(EXIT_USAGE, f"{args.scene} is not a valid scene:\n{lines}")
     overrides = {}
     if args.precision:
         overrides["precision"] = args.precision
-    if args.spp:
+    if args.spp is not None:
         overrides["samples_per_pixel"] = args.spp
     if overrides:
         try:
@@ -69,14 +54,14 @@ def cmd_render(args: argparse.Namespace) -> int:
             doc["render"].update(overrides)
             scene = parse_scene(doc)
         except SceneError as exc:
-            return _fail(EXIT_USAGE, "; ".join(str(e) for e in exc.errors))
+            return fail(EXIT_USAGE, "; ".join(str(e) for e in exc.errors))
 
     try:
-        result = Renderer(args.device).render(scene, robust=not args.naive)
+        result = Renderer(_device(args)).render(scene, robust=not args.naive)
     except RenderError as exc:
-        return _fail(EXIT_FAILED, f"render failed: {exc}")
+        return fail(EXIT_FAILED, f"render failed: {exc}")
     except RuntimeError as exc:  # DeviceNotFound
-        return _fail(EXIT_FAILED, str(exc))
+        return fail(EXIT_FAILED, str(exc))
     stats = result.stats
     metadata = {
         "Software": "Brass 0.1.0",
@@ -89,7 +74,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         write_image(args.output, result.image, format=fmt, metadata=metadata,
                     quantization=args.quantization)  # fmt: skip
     except (OSError, ValueError) as exc:
-        return _fail(EXIT_FAILED, f"cannot write {args.output}: {exc}")
+        return fail(EXIT_FAILED, f"cannot write {args.output}: {exc}")
     cam = scene.camera
     print(
         f"{args.output}: {cam.width}x{cam.height}, {stats['kernel']}\n"
@@ -110,9 +95,9 @@ def cmd_devices(args: argparse.Namespace) -> int:
         print(json.dumps(devices, indent=2))
         return EXIT_OK if devices else EXIT_FAILED
     if not devices:
-        return _fail(EXIT_FAILED, "no OpenCL device found (apt-get install pocl-opencl-icd)")
+        return fail(EXIT_FAILED, "no OpenCL device found (apt-get install pocl-opencl-icd)")
     try:
-        chosen = select_device(args.device).name
+        chosen = select_device(_device(args)).name
     except DeviceNotFound as exc:
         chosen = None
         print(f"brass: {exc}", file=sys.stderr)
@@ -135,18 +120,17 @@ def cmd_schema(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="brass", description="Brass: a Phong ray tracer on OpenCL"
-    )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+def register(sub) -> None:
+    """Add render, devices and schema to ``brass``'s subcommands."""
 
     p = sub.add_parser("render", help="render a scene locally", description=cmd_render.__doc__)
     p.add_argument("scene", help="scene document (JSON)")
     p.add_argument("-o", "--output", required=True, help="output image: .png .jpg .exr .tiff")
     p.add_argument("--device", default=None, help="OpenCL device name substring")
     p.add_argument("--precision", choices=["fp32", "fp64"], help="override render.precision")
-    p.add_argument("--spp", type=int, help="override render.samples_per_pixel")
+    p.add_argument(
+        "--spp", type=positive_int, help="override render.samples_per_pixel (at least 1)"
+    )
     p.add_argument(
         "--quantization",
         choices=["round", "truncate"],
@@ -163,29 +147,3 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("schema", help="print the scene JSON Schema", description=cmd_schema.__doc__)
     p.set_defaults(func=cmd_schema)
-
-    try:
-        from service import commands
-    except ImportError:
-        commands = None
-    if commands is not None and hasattr(commands, "register"):
-        commands.register(sub)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if hasattr(args, "device") and args.device is None:
-        # The one settings class: BRASS_DEVICE picks the device when no flag does
-        from service.settings import Settings
-
-        args.device = Settings().device
-    try:
-        return args.func(args)
-    except UsageError as exc:
-        return _fail(EXIT_USAGE, str(exc))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,104 @@
+"""What every ``brass`` command shares: exit codes, error output, settings, arguments.
+
+Exit codes: 0 success; 1 a failed render or job, an unreachable device or server;
+2 bad arguments, settings or a refused scene (with the field or setting named,
+never a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+__all__ = [
+    "EXIT_FAILED",
+    "EXIT_OK",
+    "EXIT_USAGE",
+    "UsageError",
+    "fail",
+    "load_settings",
+    "output_format",
+    "positive_float",
+    "positive_int",
+    "read_scene_file",
+]
+
+
+class UsageError(Exception):
+    """A bad argument or setting: ``main`` prints it and exits 2."""
+
+
+def fail(code: int, message: str) -> int:
+    """Print ``brass: message`` on stderr; return ``code`` (the command's exit status)."""
+    print(f"brass: {message}", file=sys.stderr)
+    return code
+
+
+def load_settings(**overrides):
+    """Settings from the ``BRASS_*`` environment with the given flags on top
+    (None: the flag was not given). A bad value raises :class:`UsageError` naming
+    the setting and its variable."""
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    given = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        settings = Settings(**given)
+        settings.token_value  # noqa: B018 -- reads token_file now, so a bad one is a usage error
+    except ValidationError as exc:
+        lines = "\n".join(
+            f"  {_setting_name(e['loc'])}: {e['msg']} (got {e.get('input')!r})"
+            for e in exc.errors()
+        )
+        raise UsageError(f"bad settings (flags or BRASS_* variables):\n{lines}") from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return settings
+
+
+def _setting_name(loc: tuple) -> str:
+    name = str(loc[0]) if loc else "settings"
+    return f"{name} (BRASS_{name.upper()})" if loc else name
+
+
+def output_format(path: str) -> str:
+    """The image format named by ``-o PATH``'s extension."""
+    from kernels.image import format_from_path
+
+    try:
+        return format_from_path(path)
+    except ValueError as exc:
+        raise UsageError(f"-o {path}: {exc}") from None
+
+
+def read_scene_file(path: str) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError as exc:
+        raise UsageError(f"cannot read {path}: {exc.strerror}") from None
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type``: an integer ≥ 1 (argparse names the option and exits 2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """An argparse ``type``: a number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be greater than 0, got {text}")
+    return value
