@@ -83,23 +83,6 @@ class Job:
     def finished(self) -> bool:
         return self.status in FINISHED
 
-    def to_api(self) -> dict:
-        """The job as ``shared/spec/api.md`` shows it."""
-        base = f"/v1/jobs/{self.id}"
-        return {
-            "id": self.id,
-            "status": self.status.value,
-            "progress": self.progress,
-            "priority": self.priority,
-            "created_at": iso_utc(self.created_at),
-            "started_at": iso_utc(self.started_at),
-            "finished_at": iso_utc(self.finished_at),
-            "attempts": self.attempts,
-            "error": self.error,
-            "stats": self.stats,
-            "links": {"self": base, "image": f"{base}/image"},
-        }
-
 
 @dataclass(frozen=True)
 class Claim:
@@ -136,16 +119,3 @@ class WorkerRecord:
     jobs_done: int
     state: str
     """active, lost (silent for longer than its lease) or stopped (cleanly)."""
-
-    def to_api(self) -> dict:
-        return {
-            "id": self.id,
-            "host": self.host,
-            "pid": self.pid,
-            "device": self.device,
-            "state": self.state,
-            "current_job": self.current_job,
-            "jobs_done": self.jobs_done,
-            "started_at": iso_utc(self.started_at),
-            "last_heartbeat": iso_utc(self.last_heartbeat),
-        }

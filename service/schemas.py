@@ -1,15 +1,24 @@
-"""Response shapes, for the OpenAPI document (the routes send ``Job.to_api()`` as is)."""
+"""The API's response bodies: the routes return these models, and OpenAPI shows them.
+
+The job's links are made here, in the service layer, from the routes' own paths
+(:class:`JobOut.from_job` takes the app or router that mounts them), so a change
+of prefix cannot leave a stale URL in a job.
+"""
 
 from __future__ import annotations
 
 from http import HTTPStatus
+from typing import Literal, Protocol
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
+
+from jobs.models import Job, JobStatus, WorkerRecord, iso_utc
 
 __all__ = [
     "PROBLEM_REF",
     "JobList",
     "JobOut",
+    "JobStats",
     "ProblemOut",
     "WorkerList",
     "WorkerOut",
@@ -20,11 +29,28 @@ PROBLEM_REF = "#/components/schemas/Problem"
 
 
 class JobStats(BaseModel):
-    render_seconds: float
-    rays: int
-    mrays_per_s: float
-    device: str
-    kernel: str
+    """The renderer's statistics of a succeeded job (``kernels.render.RenderResult.stats``).
+
+    Every key the renderer emits is listed; each is optional, since a job's stats are
+    what its worker wrote, and the routes leave absent keys out rather than send
+    ``null`` (``response_model_exclude_unset``). Keys the renderer adds later (error
+    estimates, say) pass through as they are."""
+
+    model_config = ConfigDict(extra="allow")
+
+    render_seconds: float | None = Field(None, description="the whole render call")
+    build_seconds: float | None = Field(
+        None, description="scene packing and program build (or cache hit)"
+    )
+    bvh_seconds: float | None = Field(None, description="BVH build")
+    kernel_seconds: float | None = Field(None, description="the kernel's tiles and the read-back")
+    program_built: bool | None = Field(None, description="this render compiled its program")
+    rays: int | None = Field(None, description="camera rays: width × height × samples_per_pixel")
+    mrays_per_s: float | None = Field(None, description="rays / render_seconds / 10⁶")
+    device: str | None = Field(None, description="the OpenCL device")
+    kernel: str | None = Field(
+        None, description="the kernel variant, e.g. 'spheres=1 planes=0 ... fp32'"
+    )
 
 
 class JobLinks(BaseModel):
@@ -32,11 +58,17 @@ class JobLinks(BaseModel):
     image: str
 
 
+class RoutePaths(Protocol):
+    """What :meth:`JobOut.from_job` needs of an app or router: Starlette's ``url_path_for``."""
+
+    def url_path_for(self, name: str, /, **path_params: str) -> str: ...
+
+
 class JobOut(BaseModel):
     """A job, as shared/spec/api.md shows it."""
 
     id: str
-    status: str = Field(description="queued | running | succeeded | failed | cancelled")
+    status: JobStatus
     progress: float = Field(ge=0, le=1)
     priority: int
     created_at: str
@@ -46,6 +78,27 @@ class JobOut(BaseModel):
     error: str | None
     stats: JobStats | None
     links: JobLinks
+
+    @classmethod
+    def from_job(cls, job: Job, paths: RoutePaths) -> JobOut:
+        """The job's JSON; its links are the paths of the ``get_job`` and
+        ``get_image`` routes of ``paths`` (the app, or a router that holds them)."""
+        return cls(
+            id=job.id,
+            status=job.status,
+            progress=job.progress,
+            priority=job.priority,
+            created_at=iso_utc(job.created_at),
+            started_at=iso_utc(job.started_at),
+            finished_at=iso_utc(job.finished_at),
+            attempts=job.attempts,
+            error=job.error,
+            stats=job.stats,
+            links=JobLinks(
+                self=str(paths.url_path_for("get_job", job_id=job.id)),
+                image=str(paths.url_path_for("get_image", job_id=job.id)),
+            ),
+        )
 
 
 class JobList(BaseModel):
@@ -60,11 +113,27 @@ class WorkerOut(BaseModel):
     host: str
     pid: int
     device: str | None = Field(description="its OpenCL device")
-    state: str = Field(description="active | lost (silent past its lease) | stopped")
+    state: Literal["active", "lost", "stopped"] = Field(
+        description="lost: silent for longer than its lease (its job is taken up again)"
+    )
     current_job: str | None = Field(description="the job it is rendering, if any")
     jobs_done: int = Field(description="jobs it has rendered to success")
     started_at: str
     last_heartbeat: str
+
+    @classmethod
+    def from_record(cls, w: WorkerRecord) -> WorkerOut:
+        return cls(
+            id=w.id,
+            host=w.host,
+            pid=w.pid,
+            device=w.device,
+            state=w.state,
+            current_job=w.current_job,
+            jobs_done=w.jobs_done,
+            started_at=iso_utc(w.started_at),
+            last_heartbeat=iso_utc(w.last_heartbeat),
+        )
 
 
 class WorkerList(BaseModel):

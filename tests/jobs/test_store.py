@@ -21,7 +21,7 @@ from tests.jobs.helpers import sha, submit, tiny_scene
 LEASE = 10.0
 
 
-# -- submit, get, to_api --------------------------------------------------------
+# -- submit, get --------------------------------------------------------------
 
 
 def test_submit_then_get_round_trips(store):
@@ -43,27 +43,6 @@ def test_submit_then_get_round_trips(store):
 def test_get_unknown_raises(store):
     with pytest.raises(JobNotFound):
         store.get("0" * 32)
-
-
-def test_to_api_matches_the_contract(store, clock):
-    job = submit(store)
-    api = job.to_api()
-    assert set(api) == {
-        "id", "status", "progress", "priority", "created_at", "started_at",
-        "finished_at", "attempts", "error", "stats", "links",
-    }  # fmt: skip
-    assert api["status"] == "queued" and api["started_at"] is None
-    assert api["created_at"] == "2026-12-14T12:00:00.000Z"
-    assert api["links"] == {"self": f"/v1/jobs/{job.id}", "image": f"/v1/jobs/{job.id}/image"}
-
-    claim = store.claim("w", LEASE)
-    clock.advance(1.5)
-    store.complete(job.id, claim.attempt, stats={"rays": 256}, image_key="k")
-    api = store.get(job.id).to_api()
-    assert api["status"] == "succeeded" and api["progress"] == 1.0 and api["attempts"] == 1
-    assert api["started_at"] == "2026-12-14T12:00:00.000Z"
-    assert api["finished_at"] == "2026-12-14T12:00:01.500Z"
-    assert api["stats"] == {"rays": 256}
 
 
 def test_times_are_stored_as_utc(store_url):
@@ -508,11 +487,8 @@ def test_workers_register_claim_heartbeat_and_finish(store, clock):
     claim = store.claim("w1", 3)
     store.fail(b.id, claim.attempt, error="x")
     assert store.workers()[0].jobs_done == 1  # done means rendered to success
-    assert w.to_api() == {
-        "id": "w1", "host": "render-1", "pid": 42, "device": "pthread-cpu", "state": "active",
-        "current_job": None, "jobs_done": 1, "started_at": "2026-12-14T12:00:00.000Z",
-        "last_heartbeat": "2026-12-14T12:00:03.000Z",
-    }  # fmt: skip
+    assert (w.host, w.pid, w.device, w.state) == ("render-1", 42, "pthread-cpu", "active")
+    assert (w.last_heartbeat - w.started_at).total_seconds() == 3
 
 
 def test_a_silent_worker_is_lost_and_its_job_taken_up(store, clock):

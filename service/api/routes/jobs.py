@@ -6,7 +6,7 @@ import hashlib
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Header, Path, Query, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from jobs.models import (
@@ -74,8 +74,8 @@ async def read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
-def _job_response(job: Job, status_code: int = 200, headers: dict | None = None) -> JSONResponse:
-    return JSONResponse(job.to_api(), status_code=status_code, headers=headers)
+def _job_out(request: Request, job: Job) -> JobOut:
+    return JobOut.from_job(job, request.app)
 
 
 def _not_found(job_id: str) -> Problem:
@@ -93,6 +93,7 @@ def _get(store, job_id: str) -> Job:
     "",
     status_code=202,
     response_model=JobOut,
+    response_model_exclude_unset=True,
     responses={
         200: {
             "model": JobOut,
@@ -104,6 +105,7 @@ def _get(store, job_id: str) -> Job:
 )
 async def submit_job(
     request: Request,
+    response: Response,
     settings: SettingsDep,
     store: StoreDep,
     priority: Annotated[
@@ -154,11 +156,20 @@ async def submit_job(
             type="idempotency-key-reused",
             title="Idempotency-Key reused",
         ) from None
-    return _job_response(job, 202 if created else 200, {"Location": f"/v1/jobs/{job.id}"})
+    out = _job_out(request, job)
+    response.status_code = 202 if created else 200
+    response.headers["Location"] = out.links.self
+    return out
 
 
-@router.get("", response_model=JobList, responses=problem_responses(401, 422))
+@router.get(
+    "",
+    response_model=JobList,
+    response_model_exclude_unset=True,
+    responses=problem_responses(401, 422),
+)
 def list_jobs(
+    request: Request,
     store: StoreDep,
     status: Annotated[JobStatus | None, Query(description="only jobs in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=500, description="jobs per page")] = 50,
@@ -177,13 +188,18 @@ def list_jobs(
             title="Invalid request parameters",
             errors=[FieldError("query.cursor", str(exc) or "not a cursor this server handed out")],
         ) from None
-    return JSONResponse({"jobs": [j.to_api() for j in jobs], "next": next_cursor})
+    return JobList(jobs=[_job_out(request, j) for j in jobs], next=next_cursor)
 
 
-@router.get("/{job_id}", response_model=JobOut, responses=problem_responses(401, 404))
-def get_job(job_id: JobId, store: StoreDep):
+@router.get(
+    "/{job_id}",
+    response_model=JobOut,
+    response_model_exclude_unset=True,
+    responses=problem_responses(401, 404),
+)
+def get_job(request: Request, job_id: JobId, store: StoreDep):
     """One job: its state, progress and render statistics."""
-    return _job_response(_get(store, job_id))
+    return _job_out(request, _get(store, job_id))
 
 
 @router.get(
@@ -244,8 +260,13 @@ def get_image(
     )
 
 
-@router.delete("/{job_id}", response_model=JobOut, responses=problem_responses(401, 404, 409))
-def cancel_job(job_id: JobId, store: StoreDep):
+@router.delete(
+    "/{job_id}",
+    response_model=JobOut,
+    response_model_exclude_unset=True,
+    responses=problem_responses(401, 404, 409),
+)
+def cancel_job(request: Request, job_id: JobId, store: StoreDep):
     """Cancel a job: a queued one never starts, a running one stops within a tile."""
     try:
         job = store.cancel(job_id)
@@ -259,4 +280,4 @@ def cancel_job(job_id: JobId, store: StoreDep):
             type="job-finished",
             title="Job already finished",
         ) from None
-    return _job_response(job)
+    return _job_out(request, job)

@@ -5,10 +5,9 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
-from fastapi.responses import JSONResponse
 
 from service.api.deps import StoreDep
-from service.schemas import WorkerList, problem_responses
+from service.schemas import WorkerList, WorkerOut, problem_responses
 
 __all__ = ["router"]
 
@@ -27,4 +26,4 @@ def list_workers(
     host, pid, device, state, current job, jobs done and last heartbeat. A worker
     silent for longer than its lease is ``lost`` (its job is taken up again)."""
     workers = store.workers(state=state, limit=limit)
-    return JSONResponse({"workers": [w.to_api() for w in workers]})
+    return WorkerList(workers=[WorkerOut.from_record(w) for w in workers])
