@@ -1,4 +1,5 @@
-"""Prometheus metrics, read from the job store (the workers are other processes).
+"""Prometheus metrics (``prometheus_client``), read from the job store (the workers
+are other processes).
 
 Render time and rays come from the ``stats`` of succeeded jobs. A succeeded job never
 changes again, so :class:`RenderTotals` counts each one once and, on each scrape,
@@ -13,10 +14,13 @@ import threading
 from collections import deque
 from datetime import datetime, timedelta
 
+from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+
 from jobs.models import Job, JobStatus
 from jobs.store import JobStore
 
-__all__ = ["RENDER_BUCKETS", "RenderTotals", "exposition"]
+__all__ = ["RENDER_BUCKETS", "RenderTotals", "StoreCollector", "exposition", "metrics_registry"]
 
 RENDER_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0)
 RECENT = 50
@@ -29,7 +33,7 @@ class RenderTotals:
     """Cumulative render statistics over every succeeded job in a store."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self.lock = threading.RLock()
         self.bucket_counts = [0] * len(RENDER_BUCKETS)
         self.count = 0
         self.seconds_sum = 0.0
@@ -52,7 +56,7 @@ class RenderTotals:
                 self.bucket_counts[i] += 1
 
     def update(self, store: JobStore) -> None:
-        with self._lock:
+        with self.lock:
             stop = self._frontier - _CLOCK_SKEW if self._frontier else None
             oldest_unfinished = newest = None
             cursor = None
@@ -80,71 +84,69 @@ class RenderTotals:
         return sum(r for _, r in self._recent) / seconds if seconds > 0 else 0.0
 
 
-def _escape(value: str) -> str:
-    return value.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
+class StoreCollector:
+    """A ``prometheus_client`` collector over one app's job store and render totals.
+
+    Each scrape asks the store afresh (the workers are other processes), so the
+    metrics are built as families at collect time, not kept in live metric objects."""
+
+    def __init__(self, store: JobStore, totals: RenderTotals, opencl_usable, version: str):
+        self.store = store
+        self.totals = totals
+        self.opencl_usable = opencl_usable  # () -> bool, asked at each scrape
+        self.version = version
+
+    def collect(self):
+        totals = self.totals
+        totals.update(self.store)
+        info = GaugeMetricFamily("brass_build_info", "Brass version.", labels=["version"])
+        info.add_metric([self.version], 1)
+        yield info
+        yield GaugeMetricFamily(
+            "brass_queue_depth", "Jobs waiting in the queue.", value=self.store.queue_depth()
+        )
+        jobs = GaugeMetricFamily("brass_jobs", "Jobs in the store, by state.", labels=["state"])
+        for state, n in sorted(self.store.counts().items()):
+            jobs.add_metric([state], n)
+        yield jobs
+        with totals.lock:
+            buckets = [
+                (repr(b), n) for b, n in zip(RENDER_BUCKETS, totals.bucket_counts, strict=True)
+            ]
+            buckets.append(("+Inf", totals.count))
+            seconds_sum, rays_sum = totals.seconds_sum, totals.rays_sum
+            recent = totals.recent_rays_per_second
+        render = HistogramMetricFamily(
+            "brass_render_seconds",
+            "Render time of succeeded jobs (the renderer's whole call, kernel build included).",
+        )
+        render.add_metric([], buckets, sum_value=seconds_sum)
+        yield render
+        yield CounterMetricFamily(
+            "brass_rays",
+            "Camera rays (width x height x samples per pixel) of succeeded jobs; "
+            "shadow and reflection rays are not counted.",
+            value=rays_sum,
+        )
+        yield GaugeMetricFamily(
+            "brass_rays_per_second",
+            f"Camera rays per render second over the last {RECENT} succeeded jobs.",
+            value=recent,
+        )
+        yield GaugeMetricFamily(
+            "brass_opencl_device_usable",
+            "1 if an OpenCL device this server may use is present in the API process.",
+            value=int(self.opencl_usable()),
+        )
 
 
-def _number(value: float) -> str:
-    return repr(float(value)) if isinstance(value, float) else str(value)
+def metrics_registry(collector: StoreCollector) -> CollectorRegistry:
+    """A registry of its own per app (the global one would mix apps, e.g. in tests)."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(collector)
+    return registry
 
 
-def exposition(
-    *,
-    queue_depth: int,
-    counts: dict[str, int],
-    totals: RenderTotals,
-    opencl_usable: bool,
-    version: str,
-) -> str:
+def exposition(registry: CollectorRegistry) -> bytes:
     """The Prometheus text exposition format (version 0.0.4)."""
-    out: list[str] = []
-
-    def metric(name: str, kind: str, help_text: str, samples: list[tuple[str, dict, float]]):
-        out.append(f"# HELP {name} {help_text}")
-        out.append(f"# TYPE {name} {kind}")
-        for suffix, labels, value in samples:
-            text = ",".join(f'{k}="{_escape(str(v))}"' for k, v in labels.items())
-            out.append(
-                f"{name}{suffix}{{{text}}} {_number(value)}"
-                if text
-                else f"{name}{suffix} {_number(value)}"
-            )
-
-    metric("brass_build_info", "gauge", "Brass version.", [("", {"version": version}, 1)])
-    metric("brass_queue_depth", "gauge", "Jobs waiting in the queue.", [("", {}, queue_depth)])
-    metric(
-        "brass_jobs",
-        "gauge",
-        "Jobs in the store, by state.",
-        [("", {"state": s}, n) for s, n in sorted(counts.items())],
-    )
-    buckets = [
-        ("_bucket", {"le": repr(b)}, n)
-        for b, n in zip(RENDER_BUCKETS, totals.bucket_counts, strict=True)
-    ]
-    buckets.append(("_bucket", {"le": "+Inf"}, totals.count))
-    metric(
-        "brass_render_seconds",
-        "histogram",
-        "Render time of succeeded jobs (the renderer's whole call, kernel build included).",
-        [*buckets, ("_sum", {}, totals.seconds_sum), ("_count", {}, totals.count)],
-    )
-    metric(
-        "brass_rays",
-        "counter",
-        "Rays traced by succeeded jobs (primary samples, shadow and reflection rays).",
-        [("_total", {}, totals.rays_sum)],
-    )
-    metric(
-        "brass_rays_per_second",
-        "gauge",
-        f"Rays per render second over the last {RECENT} succeeded jobs.",
-        [("", {}, totals.recent_rays_per_second)],
-    )
-    metric(
-        "brass_opencl_device_usable",
-        "gauge",
-        "1 if an OpenCL device this server may use is present in the API process.",
-        [("", {}, int(opencl_usable))],
-    )
-    return "\n".join(out) + "\n"
+    return generate_latest(registry)

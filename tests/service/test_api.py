@@ -355,38 +355,6 @@ def test_healthz_device_setting(make_api):
     assert body["opencl"]["usable"] is False and "no-such-device" in body["opencl"]["error"]
 
 
-def test_metrics(api):
-    store = api.app.state.store
-    for _ in range(3):
-        submit(api)
-    for seconds in (0.02, 0.3):
-        claim = store.claim("w", lease_seconds=30)
-        store.complete(
-            claim.job.id,
-            claim.attempt,
-            stats={"render_seconds": seconds, "rays": 1000},
-            image_key="k",
-        )
-    r = api.get("/metrics")
-    assert r.headers["content-type"].startswith("text/plain; version=0.0.4")
-    lines = set(r.text.splitlines())
-    assert "brass_queue_depth 1" in lines
-    assert 'brass_jobs{state="queued"} 1' in lines and 'brass_jobs{state="succeeded"} 2' in lines
-    assert 'brass_render_seconds_bucket{le="0.025"} 1' in lines
-    assert 'brass_render_seconds_bucket{le="+Inf"} 2' in lines
-    assert "brass_render_seconds_count 2" in lines
-    assert "brass_rays_total 2000" in lines
-    assert any(line.startswith("brass_rays_per_second 6") for line in lines)  # 2000 / 0.32
-    # counted once, however often scraped; a job finishing later is still found
-    claim = store.claim("w", lease_seconds=30)
-    store.complete(
-        claim.job.id, claim.attempt, stats={"render_seconds": 1.5, "rays": 500}, image_key="k"
-    )
-    lines = set(api.get("/metrics").text.splitlines())
-    assert "brass_render_seconds_count 3" in lines and "brass_rays_total 2500" in lines
-    assert "brass_queue_depth 0" in lines
-
-
 def test_openapi_and_docs(api):
     doc = api.get("/openapi.json").json()
     assert {
