@@ -20,6 +20,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from kernels.scene import FieldError, SceneError
+from kernels.scene import _format_loc as format_loc  # the one JSON-path formatter
 
 __all__ = ["PROBLEM_JSON", "Problem", "install_handlers", "problem_response", "problem_type"]
 
@@ -82,20 +83,9 @@ def scene_problem(exc: SceneError) -> Problem:
     )
 
 
-def _loc_path(loc: tuple) -> str:
-    """FastAPI's ``("query", "limit")`` -> ``"query.limit"``; list indices as ``[i]``."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += f".{part}" if out else str(part)
-    return out
-
-
 def _request_validation_problem(exc: RequestValidationError) -> Problem:
     errors = [
-        FieldError(_loc_path(tuple(e.get("loc", ()))), e.get("msg", "")) for e in exc.errors()
+        FieldError(format_loc(tuple(e.get("loc", ()))), e.get("msg", "")) for e in exc.errors()
     ]
     detail = "; ".join(str(e) for e in errors) or "the request is not valid"
     return Problem(
