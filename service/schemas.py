@@ -16,6 +16,7 @@ from jobs.models import Job, JobStatus, WorkerRecord, iso_utc
 
 __all__ = [
     "PROBLEM_REF",
+    "HealthOut",
     "JobList",
     "JobOut",
     "JobStats",
@@ -138,6 +139,18 @@ class WorkerOut(BaseModel):
 
 class WorkerList(BaseModel):
     workers: list[WorkerOut]
+
+
+class HealthOut(BaseModel):
+    """``GET /healthz``: 200 when the job store answers, 503 (the same shape) when not."""
+
+    model_config = ConfigDict(extra="allow")
+
+    status: Literal["ok", "error"]
+    version: str
+    database: str = Field(description="ok, or the error the job store raised")
+    queue_depth: int | None = None
+    opencl: dict = Field(description="usable (bool), devices, device_setting, error")
 
 
 class FieldErrorOut(BaseModel):

@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse
 
 import service
 from service.api.deps import SettingsDep, StoreDep
+from service.schemas import HealthOut
 
 router = APIRouter(tags=["health"])
 
@@ -48,7 +49,7 @@ def opencl_status(device: str | None) -> dict:
     return status
 
 
-@router.get("/healthz")
+@router.get("/healthz", response_model=HealthOut, responses={503: {"model": HealthOut}})
 def healthz(settings: SettingsDep, store: StoreDep):
     """Liveness and readiness: job store, queue depth and OpenCL device."""
     body = {"status": "ok", "version": service.__version__}

@@ -195,7 +195,7 @@ def list_jobs(
     "/{job_id}",
     response_model=JobOut,
     response_model_exclude_unset=True,
-    responses=problem_responses(401, 404),
+    responses=problem_responses(401, 404, 422),
 )
 def get_job(request: Request, job_id: JobId, store: StoreDep):
     """One job: its state, progress and render statistics."""
@@ -264,7 +264,7 @@ def get_image(
     "/{job_id}",
     response_model=JobOut,
     response_model_exclude_unset=True,
-    responses=problem_responses(401, 404, 409),
+    responses=problem_responses(401, 404, 409, 422),
 )
 def cancel_job(request: Request, job_id: JobId, store: StoreDep):
     """Cancel a job: a queued one never starts, a running one stops within a tile."""
