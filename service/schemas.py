@@ -7,6 +7,7 @@ of prefix cannot leave a stale URL in a job.
 
 from __future__ import annotations
 
+import dataclasses
 from http import HTTPStatus
 from typing import Literal, Protocol
 
@@ -124,17 +125,9 @@ class WorkerOut(BaseModel):
 
     @classmethod
     def from_record(cls, w: WorkerRecord) -> WorkerOut:
-        return cls(
-            id=w.id,
-            host=w.host,
-            pid=w.pid,
-            device=w.device,
-            state=w.state,
-            current_job=w.current_job,
-            jobs_done=w.jobs_done,
-            started_at=iso_utc(w.started_at),
-            last_heartbeat=iso_utc(w.last_heartbeat),
-        )
+        data = dataclasses.asdict(w)
+        data.update(started_at=iso_utc(w.started_at), last_heartbeat=iso_utc(w.last_heartbeat))
+        return cls.model_validate(data)
 
 
 class WorkerList(BaseModel):

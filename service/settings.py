@@ -175,6 +175,20 @@ class Settings(BaseSettings):
             raise ValueError(f"token_file: {self.token_file} is empty (write the token in it)")
         return token
 
+    def worker_options(self) -> dict:
+        """The keyword arguments of ``jobs.worker.Worker`` these settings give: a worker
+        takes every default from here, none from its own signature."""
+        return {
+            "device": self.device,
+            "lease_seconds": self.lease_seconds,
+            "poll_seconds": self.poll_seconds,
+            "idle_poll_seconds": self.idle_poll_seconds,
+            "heartbeat_seconds": self.heartbeat_seconds,
+            "limits": self.scene_limits,
+            "tile_rows": self.tile_rows,
+            "shutdown_grace": self.shutdown_grace_seconds,
+        }
+
     def worker_environment(self) -> dict[str, str]:
         """``BRASS_*`` variables that give a child ``brass worker`` these settings.
 

@@ -11,23 +11,15 @@ import argparse
 import json
 import sys
 
-from service.cli.common import (
-    EXIT_FAILED,
-    EXIT_OK,
-    EXIT_USAGE,
-    fail,
-    load_settings,
-    output_format,
-    positive_int,
-    read_scene_file,
-)
+from service.cli import common
+from service.cli.common import EXIT_FAILED, EXIT_OK, EXIT_USAGE, fail
 
 __all__ = ["register"]
 
 
 def _device(args: argparse.Namespace) -> str | None:
     """``--device``, else the ``BRASS_DEVICE`` setting."""
-    return args.device if args.device is not None else load_settings().device
+    return args.device if args.device is not None else common.load_settings().device
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -36,8 +28,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     from kernels.render import Renderer, RenderError
     from kernels.scene import SceneError, parse_scene
 
-    fmt = output_format(args.output)
-    data = read_scene_file(args.scene)
+    fmt = common.output_format(args.output)
+    data = common.read_scene_file(args.scene)
     try:
         scene = parse_scene(data)
     except SceneError as exc:
@@ -129,7 +121,7 @@ def register(sub) -> None:
     p.add_argument("--device", default=None, help="OpenCL device name substring")
     p.add_argument("--precision", choices=["fp32", "fp64"], help="override render.precision")
     p.add_argument(
-        "--spp", type=positive_int, help="override render.samples_per_pixel (at least 1)"
+        "--spp", type=common.positive_int, help="override render.samples_per_pixel (at least 1)"
     )
     p.add_argument(
         "--quantization",

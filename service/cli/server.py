@@ -37,15 +37,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """Run the HTTP API and local render workers until SIGTERM or Ctrl-C."""
     import uvicorn
 
+    flags = ("host", "port", "data_dir", "workers", "token", "token_file")
     settings = load_settings(
-        host=args.host,
-        port=args.port,
-        data_dir=args.data_dir,
         database_url=args.database,
-        workers=args.workers,
-        token=args.token,
-        token_file=args.token_file,
         insecure_bind=True if args.insecure_bind else None,
+        **{name: getattr(args, name) for name in flags},
     )
     try:
         settings.check_bind()
@@ -112,18 +108,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         _exit_with_parent(args.parent_pid)
     from jobs.worker import run_worker_process
 
-    run_worker_process(
-        settings.database,
-        settings.data_dir,
-        device=settings.device,
-        lease_seconds=settings.lease_seconds,
-        poll_seconds=settings.poll_seconds,
-        idle_poll_seconds=settings.idle_poll_seconds,
-        limits=settings.scene_limits,
-        tile_rows=settings.tile_rows,
-        shutdown_grace=settings.shutdown_grace_seconds,
-        heartbeat_seconds=settings.heartbeat_seconds,
-    )
+    run_worker_process(settings.database, settings.data_dir, **settings.worker_options())
     return EXIT_OK
 
 
