@@ -1,10 +1,14 @@
 """Building the OpenCL programs: one module, one cache.
 
-The kernel sources are real ``.cl`` files in ``kernels/cl/`` sharing
-``brass.h`` (as pyopencl keeps ``pyopencl/cl/``).  A program is specialised
-per scene at build time: a :class:`Features` value becomes ``-D`` build
-options made only from validated integers, so the code for what a scene
-lacks is compiled out and no scene text ever reaches the compiler.
+The kernel is one real ``.cl`` file, ``kernels/cl/trace.cl``, with its
+headers beside it (as pyopencl keeps ``pyopencl/cl/``), plus ``params.h``,
+generated from the parameter tables of :mod:`kernels.abi`.  A program is
+specialised per scene at build time: a :class:`Features` value becomes
+``-D`` build options made only from validated integers (and the constants of
+:mod:`kernels.abi`), so the code for what a scene lacks is compiled out and
+no scene text ever reaches the compiler.  Every variant builds the same
+integrator: 16 (fp32) or 8 (fp64) lanes walking BVHs, or, for ``plain``,
+one lane testing every primitive.
 
 Built programs are cached per context and per feature set in this process;
 across processes pyopencl's binary cache (``PYOPENCL_CACHE_DIR``, by default
@@ -22,6 +26,8 @@ from importlib import resources
 from weakref import WeakKeyDictionary
 
 import pyopencl as cl
+
+from kernels import abi
 
 __all__ = ["Features", "build_program", "kernel_source"]
 
@@ -44,7 +50,7 @@ class Features:
     many_lights: bool = True
     fp64: bool = False
     robust: bool = True
-    packet: bool = True  # trace.cl (packets, BVH); False: render.cl (one pixel, brute force)
+    packet: bool = True  # packets and BVHs; False: one lane per pixel, brute force ("plain")
 
     def __post_init__(self):
         if self.max_depth is not None and not 0 <= self.max_depth <= 16:
@@ -53,8 +59,16 @@ class Features:
             raise ValueError(f"spp_k must be in 1..16, got {self.spp_k!r}")
 
     @property
-    def source(self) -> str:
-        return "trace.cl" if self.packet else "render.cl"
+    def lanes(self) -> int:
+        """Rays per work-item."""
+        if not self.packet:
+            return 1
+        return 8 if self.fp64 else 16
+
+    @property
+    def block(self) -> tuple[int, int]:
+        """The pixels (width, height) one work-item renders."""
+        return abi.BLOCKS[self.lanes]
 
     @property
     def specialised(self) -> bool:
@@ -71,10 +85,11 @@ class Features:
             "MAX_DEPTH": self.max_depth,
             "SPP_K": self.spp_k,
             "MANY_LIGHTS": self.many_lights,
-            "LANES": (8 if self.fp64 else 16) if self.packet else None,
+            "BRUTE_FORCE": not self.packet,
         }
         # int() of a bool or a range-checked int: only digits reach the compiler
-        return [f"-D{name}={int(value)}" for name, value in flags.items() if value is not None]
+        options = [f"-D{name}={int(value)}" for name, value in flags.items() if value is not None]
+        return options + abi.constant_options(self.lanes)
 
     def describe(self, n_spheres: int, n_planes: int, n_triangles: int, n_lights: int,
                  shadows: bool, max_depth: int, spp: int) -> str:  # fmt: skip
@@ -92,11 +107,11 @@ _INCLUDE = re.compile(r'^#include "([A-Za-z0-9_]+\.h)"$', re.MULTILINE)
 
 
 @cache
-def kernel_source(name: str = "render.cl") -> str:
-    """The kernel's source with its local headers inlined.
+def kernel_source(name: str = "trace.cl") -> str:
+    """The kernel's source with its local headers (and the generated ``params.h``) inlined.
 
     Inlining keeps the text self-contained, so that the build caches, which
-    hash the source text, see a change to a header too.
+    hash the source text, see a change to a header or a parameter table too.
     """
     base = resources.files("kernels").joinpath("cl")
     seen: set[str] = set()
@@ -106,6 +121,8 @@ def kernel_source(name: str = "render.cl") -> str:
         if header in seen:  # each header once; they carry include guards too
             return ""
         seen.add(header)
+        if header == "params.h":
+            return abi.params_header()
         return _INCLUDE.sub(inline, base.joinpath(header).read_text())
 
     return _INCLUDE.sub(inline, base.joinpath(name).read_text())
@@ -135,7 +152,7 @@ def build_program(
             f"{ctx.devices[0].name} has none: use precision 'fp32'"
         )
     options = [*features.build_options(), "-cl-std=CL1.2", *extra_options]
-    program = cl.Program(ctx, kernel_source(features.source)).build(options=options)
+    program = cl.Program(ctx, kernel_source()).build(options=options)
     with _lock:
         programs[key] = program
     return program, True

@@ -1,8 +1,8 @@
 """The host side of the renderer: ``render(scene) -> float image + stats``.
 
 A :class:`Renderer` holds one OpenCL context and queue.  ``render`` packs a
-parsed :class:`~kernels.scene.Scene` into flat arrays (in float64, then
-converted once to the kernel's precision), picks the program variant the
+parsed :class:`~kernels.scene.Scene` into flat arrays (:mod:`kernels.pack`:
+float64, then converted once to the kernel's precision), picks the program variant the
 scene needs (:class:`~kernels.program.Features`), and runs the kernel over
 bands of rows ("tiles"): after each tile it reports progress and honours a
 cancel.  Only the finished image crosses back to the host.
@@ -10,7 +10,6 @@ cancel.  Only the finished image crosses back to the host.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -18,12 +17,22 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyopencl as cl
 
-from kernels.bvh import build_bvh, outward
+from kernels import abi
 from kernels.device import select_device
+from kernels.pack import DeviceScene, Packed, device_scene, pack_scene
 from kernels.program import Features, build_program
-from kernels.scene import DirectionalLight, Mesh, Plane, Scene, Sphere, Triangle
+from kernels.scene import Mesh, Plane, Scene, Sphere, Triangle
 
-__all__ = ["RenderCancelled", "RenderError", "RenderResult", "Renderer", "render", "scene_features"]
+__all__ = [
+    "Packed",
+    "RenderCancelled",
+    "RenderError",
+    "RenderResult",
+    "Renderer",
+    "pack_scene",
+    "render",
+    "scene_features",
+]
 
 
 class RenderError(RuntimeError):
@@ -55,182 +64,6 @@ LOCAL_SIZE = (8, 1)
 
 def _pad(n: int) -> int:
     return -(-n // LOCAL_SIZE[0]) * LOCAL_SIZE[0]
-
-
-@dataclass
-class Packed:
-    """A scene flattened into the kernel's arrays (float64 here)."""
-
-    spheres: np.ndarray  # (n, 4) centre, radius
-    sphere_mat: np.ndarray
-    planes: np.ndarray  # (2n, 4) point, unit normal
-    plane_mat: np.ndarray
-    triangles: np.ndarray  # (3n, 4) v0, e1, e2
-    triangle_mat: np.ndarray
-    materials: np.ndarray  # (3m, 4)
-    lights: np.ndarray  # (2l, 4)
-    camera: np.ndarray  # (6, 4)
-    sphere_ids: np.ndarray  # flattened document index of each sphere
-    plane_ids: np.ndarray
-    triangle_ids: np.ndarray
-
-
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, dtype=np.float64)
-    return v / np.linalg.norm(v)
-
-
-def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
-    """Flatten ``scene`` into float64 arrays for the kernel.
-
-    With ``camera_relative`` every position is moved so that the camera sits
-    at the origin, in float64 before any rounding to float32: what is near
-    the camera is then near the origin, where float32 is densest.
-    """
-    cam = scene.camera
-    eye = np.asarray(cam.position, dtype=np.float64)
-    shift = eye if camera_relative else np.zeros(3)
-
-    names: dict[str, int] = {}
-    rows: list[list[float]] = []
-
-    def material_index(name: str) -> int:
-        if name not in names:
-            m = scene.material(name)
-            names[name] = len(names)
-            rows.extend(
-                [[*m.ambient, m.shininess], [*m.diffuse, m.reflectivity], [*m.specular, 0.0]]
-            )
-        return names[name]
-
-    # Collect plain tuples in one pass; the arithmetic is vectorised below
-    spheres, sphere_mat, planes, plane_mat, tris, tri_mat = [], [], [], [], [], []
-    sphere_ids, plane_ids, tri_ids = [], [], []
-    flat = 0  # the primitive's number in document order, meshes expanded
-    for obj in scene.objects:
-        if isinstance(obj, Sphere):
-            spheres.append((*obj.center, obj.radius))
-            sphere_mat.append(material_index(obj.material))
-            sphere_ids.append(flat)
-            flat += 1
-        elif isinstance(obj, Plane):
-            planes.append((*obj.point, *obj.normal))
-            plane_mat.append(material_index(obj.material))
-            plane_ids.append(flat)
-            flat += 1
-        else:
-            assert isinstance(obj, (Mesh, Triangle))
-            faces = obj.triangles() if isinstance(obj, Mesh) else [obj.vertices]
-            index = material_index(obj.material)
-            tris.extend(faces)
-            tri_mat.extend([index] * len(faces))
-            tri_ids.extend(range(flat, flat + len(faces)))
-            flat += len(faces)
-
-    sph = np.zeros((len(spheres), 4))
-    if spheres:
-        sph[:] = spheres
-        sph[:, :3] -= shift
-    pl = np.zeros((2 * len(planes), 4))
-    if planes:
-        raw = np.asarray(planes, dtype=np.float64)
-        pl[0::2, :3] = raw[:, :3] - shift
-        pl[1::2, :3] = raw[:, 3:] / np.linalg.norm(raw[:, 3:], axis=1, keepdims=True)
-    tri = np.zeros((3 * len(tris), 4))
-    if tris:
-        v = np.asarray(tris, dtype=np.float64)  # (n, 3 vertices, 3)
-        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-        n = np.cross(e1, e2)
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        tri[0::3, :3], tri[1::3, :3], tri[2::3, :3] = v[:, 0] - shift, e1, e2
-        tri[0::3, 3], tri[1::3, 3], tri[2::3, 3] = n[:, 0], n[:, 1], n[:, 2]
-
-    lights = []
-    for light in scene.lights:
-        intensity = [c * light.intensity for c in light.color]
-        if isinstance(light, DirectionalLight):
-            lights += [[*(-_unit(light.direction)), 0.0], [*intensity, 0.0]]
-        else:
-            lights += [[*(np.asarray(light.position) - shift), 1.0], [*intensity, 0.0]]
-
-    # Build the camera frame of scene.md in float64
-    forward = _unit(np.subtract(cam.look_at, cam.position))
-    right = _unit(np.cross(forward, cam.up))
-    true_up = np.cross(right, forward)
-    h = math.tan(math.radians(cam.fov_y) / 2)
-    aspect = cam.width / cam.height
-    camera = [
-        [*(eye - shift), 0.0],
-        [*forward, 0.0],
-        [*(right * h * aspect), 0.0],
-        [*(true_up * h), 0.0],
-        [*scene.background, 0.0],
-        [*scene.ambient_light, 0.0],
-    ]
-
-    def arr(x, width=4):
-        return np.asarray(x, dtype=np.float64).reshape(-1, width)
-
-    def idx(x):
-        return np.asarray(x, dtype=np.int32)
-
-    return Packed(
-        sph, idx(sphere_mat), pl, idx(plane_mat), tri, idx(tri_mat),
-        arr(rows), arr(lights), arr(camera), idx(sphere_ids), idx(plane_ids), idx(tri_ids),
-    )  # fmt: skip
-
-
-@dataclass
-class DeviceScene:
-    """A packed scene in the kernel's precision, BVHs built, ready for buffers."""
-
-    arrays: dict  # name -> ndarray in kernel order
-    sphere_ids: np.ndarray  # document number of each sphere slot
-    plane_ids: np.ndarray
-    triangle_ids: np.ndarray
-    bvh_seconds: float
-
-
-def _bvh_for(lo: np.ndarray, hi: np.ndarray, real) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(order, boxes in ``real`` rounded outwards, links) of a BVH over the bounds."""
-    tree = build_bvh(lo, hi)
-    boxes = np.zeros((2 * len(tree.lo), 4), dtype=real)
-    if len(tree.lo):
-        blo, bhi = outward(tree.lo, tree.hi, real)
-        boxes[0::2, :3], boxes[1::2, :3] = blo, bhi
-    return tree.order, boxes, tree.link
-
-
-def device_scene(packed: Packed, real, *, packet: bool) -> DeviceScene:
-    """Convert ``packed`` to ``real`` and, for the packet kernel, build the BVHs.
-
-    Bounds are taken of the primitives as the kernel will see them (after
-    rounding to ``real``), so that a rounded sphere never pokes out of its box.
-    """
-    t = time.perf_counter()
-    spheres = packed.spheres.astype(real)
-    tris = packed.triangles.astype(real).reshape(-1, 3, 4)
-    s_ids, t_ids = packed.sphere_ids, packed.triangle_ids
-    s_mat, t_mat = packed.sphere_mat, packed.triangle_mat
-    arrays = {}
-    if packet:
-        c = spheres[:, :3].astype(np.float64)
-        r = spheres[:, 3:4].astype(np.float64)
-        order, boxes, link = _bvh_for(c - r, c + r, real)
-        spheres, s_ids, s_mat = spheres[order], s_ids[order], s_mat[order]
-        arrays["sphere_box"], arrays["sphere_link"] = boxes, link
-        v = tris[:, :, :3].astype(np.float64)
-        corners = np.stack([v[:, 0], v[:, 0] + v[:, 1], v[:, 0] + v[:, 2]], axis=1)
-        order, boxes, link = _bvh_for(corners.min(axis=1), corners.max(axis=1), real)
-        tris, t_ids, t_mat = tris[order], t_ids[order], t_mat[order]
-        arrays["triangle_box"], arrays["triangle_link"] = boxes, link
-    arrays.update(
-        spheres=spheres, sphere_mat=s_mat, planes=packed.planes.astype(real),
-        plane_mat=packed.plane_mat, triangles=tris.reshape(-1, 4), triangle_mat=t_mat,
-        materials=packed.materials.astype(real), lights=packed.lights.astype(real),
-        camera=packed.camera.astype(real),
-    )  # fmt: skip
-    return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t)
 
 
 def scene_features(scene: Scene, *, robust: bool = True) -> Features:
@@ -269,21 +102,6 @@ class Renderer:
         flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
         return cl.Buffer(self.context, flags, hostbuf=data)
 
-    def _geometry_args(self, dev: DeviceScene, packet: bool) -> list:
-        """The kernel's geometry arguments, in GEOMETRY_PARAMS order."""
-        a = dev.arrays
-        n = np.int32
-        args = [self._buffer(a["spheres"]), self._buffer(a["sphere_mat"], np.int32),
-                n(len(a["sphere_mat"]))]  # fmt: skip
-        if packet:
-            args += [self._buffer(a["sphere_box"]), self._buffer(a["sphere_link"], np.int32)]
-        args += [self._buffer(a["planes"]), self._buffer(a["plane_mat"], np.int32),
-                 n(len(a["plane_mat"])), self._buffer(a["triangles"]),
-                 self._buffer(a["triangle_mat"], np.int32), n(len(a["triangle_mat"]))]  # fmt: skip
-        if packet:
-            args += [self._buffer(a["triangle_box"]), self._buffer(a["triangle_link"], np.int32)]
-        return args
-
     def _prepare(self, scene: Scene, robust: bool, features: Features | None, extra_options):
         packed = pack_scene(scene, camera_relative=robust)
         feats = features or scene_features(scene, robust=robust)
@@ -294,14 +112,7 @@ class Renderer:
         except RuntimeError as exc:
             raise RenderError(str(exc)) from exc
         real = np.float64 if feats.fp64 else np.float32
-        return feats, program, built, device_scene(packed, real, packet=feats.packet)
-
-    @staticmethod
-    def _blocks(feats: Features) -> tuple[int, int]:
-        """Pixels per work-item in x and y."""
-        if not feats.packet:
-            return 1, 1
-        return (4, 2) if feats.fp64 else (4, 4)
+        return feats, program, built, device_scene(packed, real, bvh=feats.packet)
 
     def primary_hits(self, scene: Scene, *, robust: bool = True,
                      features: Features | None = None) -> np.ndarray:  # fmt: skip
@@ -316,24 +127,45 @@ class Renderer:
         ids = np.empty((cam.height, cam.width), dtype=np.int32)
         out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, ids.nbytes)
         kernel = cl.Kernel(program, "primary_hits")
-        bw, bh = self._blocks(feats)
+        bw, bh = feats.block
+        values = {**dev.arrays, "width": cam.width, "height": cam.height, "ids": out}
         # NOTE: the kernel does not own its arguments: keep them alive until it ran
-        args = self._geometry_args(dev, feats.packet)
-        args += [self._buffer(dev.arrays["camera"]), np.int32(cam.width), np.int32(cam.height),
-                 out]  # fmt: skip
+        args = abi.kernel_args(abi.PRIMARY_HITS, values, self._buffer)
         kernel.set_args(*args)
         grid = (_pad(-(-cam.width // bw)), -(-cam.height // bh))
         cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE)
         cl.enqueue_copy(self.queue, ids, out)
         del args
         # Map (kind, index within kind) to the document's flattened numbering
-        kind, index = ids >> 28, ids & ((1 << 28) - 1)
-        table = {1: dev.sphere_ids, 2: dev.plane_ids, 3: dev.triangle_ids}
+        kind, index = abi.decode_hits(ids)
+        table = {
+            abi.KINDS["KIND_SPHERE"]: dev.sphere_ids,
+            abi.KINDS["KIND_PLANE"]: dev.plane_ids,
+            abi.KINDS["KIND_TRIANGLE"]: dev.triangle_ids,
+        }
         result = np.full(ids.shape, -1, dtype=np.int32)
         for k, flat in table.items():
             sel = (ids >= 0) & (kind == k)
             result[sel] = flat[index[sel]]
         return result
+
+    def _run_tiles(self, kernel, feats: Features, width: int, height: int, tile_rows,
+                   progress, cancelled) -> None:  # fmt: skip
+        """Launch ``kernel`` over bands of whole block rows, through the global offset."""
+        bw, bh = feats.block
+        rows = tile_rows or max(1, _TILE_PIXELS // width)
+        rows = max(bh, -(-rows // bh) * bh)
+        blocks_x = _pad(-(-width // bw))
+        for row0 in range(0, height, rows):
+            n = min(rows, height - row0)
+            grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
+            cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE, offset)
+            self.queue.finish()
+            done = (row0 + n) / height
+            if progress is not None:
+                progress(done)
+            if cancelled is not None and done < 1 and cancelled():
+                raise RenderCancelled(f"cancelled after {row0 + n} of {height} rows")
 
     def render(
         self,
@@ -356,56 +188,48 @@ class Renderer:
         feats, program, built, dev = self._prepare(scene, robust, features, extra_options)
         t_built = time.perf_counter()
 
-        cam = scene.camera
-        width, height = cam.width, cam.height
-        bw, bh = self._blocks(feats)
-        image = np.empty((height, width, 3), dtype=np.float32)
+        cam, settings = scene.camera, scene.render
+        image = np.empty((cam.height, cam.width, 3), dtype=np.float32)
         try:
-            a = dev.arrays
-            args = [
-                *self._geometry_args(dev, feats.packet), self._buffer(a["materials"]),
-                self._buffer(a["lights"]), np.int32(len(scene.lights)),
-                self._buffer(a["camera"]), np.int32(width), np.int32(height),
-                np.int32(scene.render.max_depth), np.int32(scene.render.grid),
-                np.int32(scene.render.shadows),
-            ]  # fmt: skip
             # The kernel writes straight into the numpy array: on a CPU device a
             # USE_HOST_PTR buffer is that memory, so no copy crosses back
             out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR,
                             hostbuf=image)  # fmt: skip
+            values = {**dev.arrays, "width": cam.width, "height": cam.height, "image": out,
+                      "max_depth": settings.max_depth, "spp_k": settings.grid,
+                      "shadows": settings.shadows}  # fmt: skip
             kernel = cl.Kernel(program, "render")
-            kernel.set_args(*args, out)
-
-            # Tiles are bands of whole block rows, launched through the global offset
-            rows = tile_rows or max(1, _TILE_PIXELS // width)
-            rows = max(bh, -(-rows // bh) * bh)
-            blocks_x = _pad(-(-width // bw))
-            for row0 in range(0, height, rows):
-                n = min(rows, height - row0)
-                grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
-                cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE, offset)
-                self.queue.finish()
-                done = (row0 + n) / height
-                if progress is not None:
-                    progress(done)
-                if cancelled is not None and done < 1 and cancelled():
-                    raise RenderCancelled(f"cancelled after {row0 + n} of {height} rows")
+            # NOTE: the kernel does not own its arguments: keep them alive until it ran
+            args = abi.kernel_args(abi.RENDER, values, self._buffer)
+            kernel.set_args(*args)
+            self._run_tiles(kernel, feats, cam.width, cam.height, tile_rows, progress, cancelled)
             # Map once so the host view is coherent (a no-op copy on PoCL's CPU device)
             mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0,
                                               image.shape, image.dtype)  # fmt: skip
             if mapped.ctypes.data != image.ctypes.data:
                 image[...] = mapped
             mapped.base.release()
+            del args
         except cl.MemoryError as exc:
             raise RenderError(f"out of device memory: {exc}") from exc
         except cl.Error as exc:
             raise RenderError(f"OpenCL error: {exc}") from exc
         t_end = time.perf_counter()
+        stats = self._stats(scene, feats, dev, built, extra_options, t_start, t_built, t_end)
+        return RenderResult(image, stats)
 
-        rays = width * height * scene.render.samples_per_pixel
+    def _stats(self, scene: Scene, feats: Features, dev: DeviceScene, built: bool,
+               extra_options, t_start: float, t_built: float, t_end: float) -> dict:  # fmt: skip
+        """The stats dict of docs/interfaces.md."""
+        rays = scene.camera.width * scene.camera.height * scene.render.samples_per_pixel
         seconds = t_end - t_start
-        n_spheres, n_planes = len(a["sphere_mat"]), len(a["plane_mat"])
-        stats = {
+        a = dev.arrays
+        variant = feats.describe(
+            a["n_spheres"], a["n_planes"], a["n_triangles"], len(scene.lights),
+            scene.render.shadows and bool(scene.lights), scene.render.max_depth,
+            scene.render.samples_per_pixel,
+        )  # fmt: skip
+        return {
             "render_seconds": seconds,
             "build_seconds": t_built - t_start - dev.bvh_seconds,
             "bvh_seconds": dev.bvh_seconds,
@@ -414,18 +238,8 @@ class Renderer:
             "rays": rays,
             "mrays_per_s": rays / seconds / 1e6 if seconds > 0 else 0.0,
             "device": self.device_name,
-            "kernel": feats.describe(
-                n_spheres,
-                n_planes,
-                len(a["triangle_mat"]),
-                len(scene.lights),
-                scene.render.shadows and bool(scene.lights),
-                scene.render.max_depth,
-                scene.render.samples_per_pixel,
-            )  # fmt: skip
-            + "".join(f" {opt.removeprefix('-cl-')}" for opt in extra_options),
+            "kernel": variant + "".join(f" {opt.removeprefix('-cl-')}" for opt in extra_options),
         }
-        return RenderResult(image, stats)
 
 
 _default: Renderer | None = None

@@ -1,0 +1,281 @@
+/* intersect.h: the intersectors, the BVH walk and the nearest/any-hit query,
+ * over LANES rays at once (lanes.h).
+ *
+ * Scene data arrive as flat arrays built by kernels/render.py, in
+ * camera-relative coordinates for the robust variant:
+ *   spheres    real4 (centre.xyz, radius), in BVH leaf order
+ *   planes     real4 (point.xyz, 0), real4 (unit normal, 0)
+ *   triangles  real4 (v0, n.x), real4 (e1 = v1 - v0, n.y), real4 (e2 = v2 - v0, n.z),
+ *              in BVH leaf order, n the unit geometric normal cross(e1, e2)
+ *   *_box      real4 lo, real4 hi per BVH node (rounded outwards)
+ *   *_link     int2 per node, root first: leaf (first primitive, count > 0);
+ *              interior (left child, -right child)
+ * A BRUTE_FORCE build gets the primitives in document order and no BVH.
+ */
+#ifndef BRASS_INTERSECT_H
+#define BRASS_INTERSECT_H
+
+#include "lanes.h"
+#include "params.h"
+
+#define BVH_STACK 64
+
+#if BRASS_FP64
+#define SLAB_WIDEN (1.0 + 1e-14)
+#else
+#define SLAB_WIDEN (1.0f + 1e-6f)
+#endif
+
+typedef struct {
+    GEOMETRY_FIELDS
+} Geometry;
+
+/* Nearest hit per lane.  NOTE: a lane with t <= 0 is inactive: every
+ * candidate t > T_MIN fails t < hit.t there. */
+typedef struct {
+    realv t;
+    intv kind;
+    intv index;
+    intv mat;             // material of the primitive hit
+    realv gx, gy, gz, gw;  // sphere: centre, radius; plane, triangle: unit normal n, n.(a point)
+} HitV;
+
+/* No hit yet, for lanes with t_max > 0; the others are inactive. */
+inline HitV no_hit(realv t_max) {
+    HitV hit = {t_max, (intv)(KIND_NONE), (intv)(-1)};
+    hit.mat = (intv)(0);
+    hit.gx = hit.gy = hit.gz = hit.gw = SPLAT(0);
+    return hit;
+}
+
+/* Record a hit where ok: the primitive's identity, material and normal data.
+ * NOTE: shadow queries never read mat and g*, so inlining drops their selects. */
+inline void keep(HitV *hit, rmask ok, realv t, int kind, int i, int mat, real4 geo) {
+    intv iok = IMASK(ok);
+    hit->t = SEL(hit->t, t, ok);
+    hit->kind = SEL(hit->kind, (intv)(kind), iok);
+    hit->index = SEL(hit->index, (intv)(i), iok);
+    hit->mat = SEL(hit->mat, (intv)(mat), iok);
+    hit->gx = SEL(hit->gx, SPLAT(geo.x), ok);
+    hit->gy = SEL(hit->gy, SPLAT(geo.y), ok);
+    hit->gz = SEL(hit->gz, SPLAT(geo.z), ok);
+    hit->gw = SEL(hit->gw, SPLAT(geo.w), ok);
+}
+
+/* The primitive each lane's ray leaves: it may not hit that primitive again,
+ * except a sphere left from its inside, whose far root it may still hit. */
+typedef struct {
+    intv kind;
+    intv index;
+    intv far_only;
+} SkipV;
+
+/* Intersect the rays with one sphere and keep the nearer hits; a = d.d and
+ * inv_a = 1 / a are the caller's, shared by every sphere. */
+inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int i, int mat,
+                       SkipV skip) {
+    v3 f = v3_subs(o, s.xyz);
+    real r = s.w;
+#if BRASS_ROBUST
+    // Compute the discriminant as r^2 - |f - (f.d / d.d) d|^2 (Ray Tracing Gems, ch. 7)
+    realv b = -v3_dot(f, d);
+    v3 l = v3_mad(d, b * inv_a, f);
+    realv disc = r * r - v3_dot(l, l);
+    rmask valid = disc >= SPLAT(0);
+    if (!ANY(valid)) return;
+    realv c = v3_dot(f, f) - r * r;
+    // Take the root without cancellation first; sgn(0) must not be OpenCL's sign(0) = 0
+    // (copysign never yields 0: a ray from the centre gets the roots -r, r)
+    realv q = b + copysign(sqrt(a * fmax(disc, SPLAT(0))), b);
+    realv t0 = c / q;
+    realv t1 = q * inv_a;
+    // A lane leaving this sphere's inside may hit only the far root; its outside, nothing
+    intv self = (skip.kind == KIND_SPHERE) & (skip.index == i);
+    rmask only_far = RMASK(self & (skip.far_only != 0));
+    valid &= NOT(RMASK(self & (skip.far_only == 0)));
+#else
+    // Solve the textbook quadratic b^2 - 4ac, assuming |d| = 1
+    realv b = R(2) * v3_dot(f, d);
+    realv c = v3_dot(f, f) - r * r;
+    realv disc = b * b - R(4) * c;
+    rmask valid = disc >= SPLAT(0);
+    if (!ANY(valid)) return;
+    realv sq = sqrt(fmax(disc, SPLAT(0)));
+    realv t0 = (-b - sq) * R(0.5);
+    realv t1 = (-b + sq) * R(0.5);
+    rmask only_far = (rmask)(0);
+#endif
+    realv tn = fmin(t0, t1);
+    realv tf = fmax(t0, t1);
+    realv t = SEL(tn, tf, only_far | (tn <= SPLAT(T_MIN)));
+    rmask ok = valid & (t > SPLAT(T_MIN)) & (t < hit->t);
+    keep(hit, ok, t, KIND_SPHERE, i, mat, s);
+}
+
+/* Intersect the rays with one two-sided plane through p with unit normal n. */
+inline void hit_plane(HitV *hit, v3 o, v3 d, real3 p, real3 n, int i, int mat, SkipV skip) {
+    realv denom = v3_dots(d, n);
+    realv t = (dot(p, n) - v3_dots(o, n)) / denom;
+    rmask ok = (denom != SPLAT(0)) & (t > SPLAT(T_MIN)) & (t < hit->t);
+#if BRASS_ROBUST
+    ok &= NOT(RMASK((skip.kind == KIND_PLANE) & (skip.index == i)));
+#endif
+    keep(hit, ok, t, KIND_PLANE, i, mat, (real4)(n, dot(p, n)));
+}
+
+/* Intersect the rays with one two-sided triangle v0, v0 + e1, v0 + e2
+ * (Moller-Trumbore); the w components carry its unit normal. */
+inline void hit_triangle(HitV *hit, v3 o, v3 d, real4 v0w, real4 e1w, real4 e2w, int i, int mat,
+                         SkipV skip) {
+    real3 v0 = v0w.xyz, e1 = e1w.xyz, e2 = e2w.xyz;
+    v3 p = v3_cross_s(d, e2);
+    realv det = v3_dots(p, e1);
+    realv inv = SPLAT(1) / det;
+    v3 s = v3_subs(o, v0);
+    realv u = v3_dot(s, p) * inv;
+    v3 q = v3_make(s.y * e1.z - s.z * e1.y, s.z * e1.x - s.x * e1.z, s.x * e1.y - s.y * e1.x);
+    realv v = v3_dot(d, q) * inv;
+    realv t = v3_dots(q, e2) * inv;
+    rmask ok = (det != SPLAT(0)) & (u >= SPLAT(0)) & (u <= SPLAT(1)) & (v >= SPLAT(0)) &
+               (u + v <= SPLAT(1)) & (t > SPLAT(T_MIN)) & (t < hit->t);
+#if BRASS_ROBUST
+    ok &= NOT(RMASK((skip.kind == KIND_TRIANGLE) & (skip.index == i)));
+#endif
+    real3 n = (real3)(v0w.w, e1w.w, e2w.w);
+    keep(hit, ok, t, KIND_TRIANGLE, i, mat, (real4)(n, dot(n, v0)));
+}
+
+/* Move each lane's coordinate p off its surface along n (a component of the
+ * unit normal, turned to the side the new ray leaves from) by OFFSET_ULPS
+ * ulps of its own magnitude per unit of normal, or by a fixed step near 0
+ * (Ray Tracing Gems, ch. 6, Waechter & Binder). */
+inline realv offset_c(realv p, realv n) {
+#if BRASS_FP64
+    VN(long) of = VN(convert_long)((double)OFFSET_ULPS * n);
+    VN(long) pi = VN(as_long)(p);
+    realv moved = VN(as_double)(pi + SEL(of, -of, pi < 0));
+    return SEL(moved, p + n * (1.0 / 1099511627776.0), fabs(p) < 1.0 / 32.0);
+#else
+    VN(int) of = VN(convert_int)((float)OFFSET_ULPS * n);
+    VN(int) pi = VN(as_int)(p);
+    realv moved = VN(as_float)(pi + SEL(of, -of, pi < 0));
+    return SEL(moved, p + n * (1.0f / 65536.0f), fabs(p) < 1.0f / 32.0f);
+#endif
+}
+
+/* The origin of a secondary ray from p on a surface with unit normal ng
+ * turned to the side the ray leaves from. */
+inline v3 offset_ray(v3 p, v3 ng) {
+#if BRASS_ROBUST
+    return v3_make(offset_c(p.x, ng.x), offset_c(p.y, ng.y), offset_c(p.z, ng.z));
+#else
+    return p;
+#endif
+}
+
+/* For an any-hit query: retire the lanes that found a hit, flagging them in
+ * *occluded; true when no lane is left. */
+inline int retire(HitV *hit, rmask *occluded) {
+    rmask found = RMASK(hit->kind != KIND_NONE);
+    hit->t = SEL(hit->t, SPLAT(-1), found);
+    *occluded |= found;
+    return !ANY(hit->t > SPLAT(0));
+}
+
+/* The slab test's inverse direction; zero components are guarded so that
+ * it never computes 0 * inf. */
+inline v3 slab_inverse(v3 d) {
+    realv tiny = SPLAT(1e-30);
+    return v3_make(SPLAT(1) / SEL(d.x, copysign(tiny, d.x), fabs(d.x) < tiny),
+                   SPLAT(1) / SEL(d.y, copysign(tiny, d.y), fabs(d.y) < tiny),
+                   SPLAT(1) / SEL(d.z, copysign(tiny, d.z), fabs(d.z) < tiny));
+}
+
+/* Intersect with primitive k of `kind` (a sphere or a triangle). */
+inline void hit_primitive(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, realv a,
+                          realv inv_a, int k, SkipV skip) {
+    if (kind == KIND_SPHERE)
+        hit_sphere(hit, o, d, a, inv_a, g->spheres[k], k, g->sphere_mat[k], skip);
+    else
+        hit_triangle(hit, o, d, g->triangles[3 * k], g->triangles[3 * k + 1],
+                     g->triangles[3 * k + 2], k, g->triangle_mat[k], skip);
+}
+
+/* Walk the BVH of `kind` with all lanes, testing each primitive of every
+ * leaf whose box some live lane enters before its current hit.  With
+ * any_hit, lanes that found a hit retire at once (shadow rays). */
+inline void traverse(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, v3 inv, realv a,
+                     realv inv_a, SkipV skip, int any_hit, rmask *occluded) {
+    global const real4 *box = kind == KIND_SPHERE ? g->sphere_box : g->triangle_box;
+    global const int2 *link = kind == KIND_SPHERE ? g->sphere_link : g->triangle_link;
+    int stack[BVH_STACK];
+    int sp = 0, node = 0;
+    for (;;) {
+        real4 lo = box[2 * node], hi = box[2 * node + 1];
+        realv tx0 = (lo.x - o.x) * inv.x, tx1 = (hi.x - o.x) * inv.x;
+        realv ty0 = (lo.y - o.y) * inv.y, ty1 = (hi.y - o.y) * inv.y;
+        realv tz0 = (lo.z - o.z) * inv.z, tz1 = (hi.z - o.z) * inv.z;
+        realv t_in = fmax(fmax(fmin(tx0, tx1), fmin(ty0, ty1)), fmax(fmin(tz0, tz1), SPLAT(0)));
+        realv t_out = fmin(fmin(fmax(tx0, tx1), fmax(ty0, ty1)), fmax(tz0, tz1));
+        // Widen the exit a little: the slab arithmetic rounds (pbrt's 1+2g3)
+        t_out = fmin(t_out * SPLAT(SLAB_WIDEN), hit->t);
+        if (ANY(t_in <= t_out)) {
+            int2 l = link[node];
+            if (l.y < 0) {
+                stack[sp++] = -l.y;
+                node = l.x;
+                continue;
+            }
+            for (int k = l.x; k < l.x + l.y; ++k) hit_primitive(g, kind, hit, o, d, a, inv_a, k, skip);
+            if (any_hit && retire(hit, occluded)) break;
+        }
+        if (sp == 0) break;
+        node = stack[--sp];
+    }
+}
+
+/* Find each lane's nearest surface with t in (T_MIN, hit->t); lanes with
+ * hit->t < 0 are inactive.  With any_hit, stop each lane at its first hit
+ * and flag it in *occluded. */
+inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int any_hit,
+                      rmask *occluded) {
+    // The slab test's inverse direction is made on first use
+    v3 inv;
+    int have_inv = 0;
+#if HAS_PLANES
+    for (int i = 0; i < g->n_planes; ++i) {
+        hit_plane(hit, o, d, g->planes[2 * i].xyz, g->planes[2 * i + 1].xyz, i, g->plane_mat[i],
+                  skip);
+    }
+    if (any_hit && retire(hit, occluded)) return;
+#endif
+#if HAS_SPHERES
+    realv a = v3_dot(d, d);
+    realv inv_a = SPLAT(1) / a;
+    if (BRUTE_FORCE || g->n_spheres <= BVH_LEAF) {
+        // A single leaf (or no tree): test every sphere
+        for (int k = 0; k < g->n_spheres; ++k)
+            hit_primitive(g, KIND_SPHERE, hit, o, d, a, inv_a, k, skip);
+        if (any_hit) retire(hit, occluded);
+    } else {
+        inv = slab_inverse(d);
+        have_inv = 1;
+        traverse(g, KIND_SPHERE, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
+    }
+    if (any_hit && !ANY(hit->t > SPLAT(0))) return;
+#else
+    realv a = SPLAT(0), inv_a = SPLAT(0);  // unused by triangles
+#endif
+#if HAS_TRIANGLES
+    if (BRUTE_FORCE) {
+        for (int k = 0; k < g->n_triangles; ++k)
+            hit_primitive(g, KIND_TRIANGLE, hit, o, d, a, inv_a, k, skip);
+        if (any_hit) retire(hit, occluded);
+    } else if (g->n_triangles > 0) {
+        if (!have_inv) inv = slab_inverse(d);
+        traverse(g, KIND_TRIANGLE, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
+    }
+#endif
+}
+
+#endif /* BRASS_INTERSECT_H */
