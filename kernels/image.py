@@ -19,17 +19,21 @@ image attribute (``ImageSpec.attribute``). What survives a write/read round trip
 * EXR: every entry, with its type (str, int, float).
 * PNG: every entry, as a text chunk, so values read back as **strings** (int/float values
   are written as ``str(value)``; PNG has no typed metadata).
-* TIFF and JPEG: only the standard tags OIIO maps, e.g. ``Software``,
-  ``ImageDescription``, ``Artist``, ``Copyright``, ``DateTime``; custom keys such as
-  ``brass:scene_sha256`` are dropped.
+* TIFF and JPEG: the standard tags OIIO maps (``Software``, ``ImageDescription``,
+  ``Artist``, ``Copyright``, ``DateTime``, and the ``Exif:``/``IPTC:``/``XMP:`` names) as
+  themselves; every other entry (such as ``brass:kernel``) would be dropped by OIIO, so
+  those travel as one JSON object ``{"brass_metadata": {...}}`` in ``ImageDescription``
+  (the caller's own description inside it), which ``read_image`` unpacks again: they
+  read back with their types, and ``ImageDescription`` as the caller gave it, or absent.
 
 ``read_image`` returns every attribute OIIO reports for the file, so the dict also holds
 format-specific entries (``oiio:ColorSpace``, ``compression``, ...), and OIIO adds a
 ``DateTime`` (the write time) to EXR and TIFF files unless the caller gives one.
 
-Writing is atomic: the image goes to a temporary file in the destination directory,
-which is fsynced and then ``os.replace``-d onto the destination; on failure the temporary
-file is removed and the destination is left untouched.
+Writing is atomic (:func:`kernels.files.atomic_write`): the image goes to a temporary
+file in the destination directory, which is fsynced and then renamed onto the
+destination; on failure the temporary file is removed and the destination is left
+untouched.
 
 Errors: a bad format, image, quantisation mode or metadata value raises ``ValueError``;
 a failure inside OpenImageIO raises ``ValueError`` naming the format and quoting OIIO's
@@ -38,15 +42,16 @@ error text.
 
 from __future__ import annotations
 
-import contextlib
+import json
 import os
 import tempfile
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
+
+from kernels.files import atomic_write
 
 __all__ = [
     "FORMATS",
@@ -184,6 +189,45 @@ def _check_metadata(metadata: dict | None) -> dict:
     return out
 
 
+# Names TIFF and JPEG keep as tags of their own (OIIO maps them); others ride in _CARRIER
+_STANDARD_TAGS = {"Software", "ImageDescription", "Artist", "Copyright", "DateTime"}
+_STANDARD_PREFIXES = ("Exif:", "IPTC:", "XMP:", "GPS:", "tiff:", "jpeg:", "oiio:")
+_CARRIER = "ImageDescription"
+_CARRIER_KEY = "brass_metadata"
+
+
+def _is_standard(key: str) -> bool:
+    return key in _STANDARD_TAGS or key.startswith(_STANDARD_PREFIXES)
+
+
+def _pack_custom(metadata: dict) -> dict:
+    """TIFF/JPEG: the entries OIIO would drop, as one JSON object in ImageDescription."""
+    custom = {k: v for k, v in metadata.items() if not _is_standard(k)}
+    if not custom:
+        return metadata
+    packed = {k: v for k, v in metadata.items() if _is_standard(k)}
+    if _CARRIER in metadata:
+        custom[_CARRIER] = metadata[_CARRIER]
+    packed[_CARRIER] = json.dumps({_CARRIER_KEY: custom}, sort_keys=True)
+    return packed
+
+
+def _unpack_custom(metadata: dict) -> dict:
+    """The inverse of :func:`_pack_custom` on what a file gave back."""
+    text = metadata.get(_CARRIER)
+    if not isinstance(text, str) or not text.startswith("{"):
+        return metadata
+    try:
+        wrapper = json.loads(text)
+    except ValueError:
+        return metadata  # an ordinary description that starts with a brace
+    if not (isinstance(wrapper, dict) and isinstance(wrapper.get(_CARRIER_KEY), dict)):
+        return metadata
+    out = {k: v for k, v in metadata.items() if k != _CARRIER}
+    out.update(wrapper[_CARRIER_KEY])
+    return out
+
+
 def _write_file(path: str, image: np.ndarray, fmt: str, metadata: dict, quantization: str) -> None:
     """Write ``image`` to ``path`` (not atomic; callers use a temporary path)."""
     info = FORMATS[fmt]
@@ -194,6 +238,8 @@ def _write_file(path: str, image: np.ndarray, fmt: str, metadata: dict, quantiza
     else:
         pixels = np.ascontiguousarray(quantize(image, quantization))
         spec = oiio.ImageSpec(width, height, 3, "uint8")
+    if fmt in ("tiff", "jpg"):
+        metadata = _pack_custom(metadata)
     for key, value in metadata.items():
         if fmt == "png" and not isinstance(value, str):
             value = str(value)  # PNG text chunks hold strings only
@@ -236,22 +282,13 @@ def write_image(
     metadata = _check_metadata(metadata)
     check_quantization(quantization)
 
-    directory, name = os.path.split(os.path.abspath(path))
-    # Same directory (so os.replace is atomic), hidden, and with the format's
-    # extension so nothing mistakes it for a finished image of another type.
-    tmp = os.path.join(directory, f".{name}.{uuid.uuid4().hex}.tmp{FORMATS[fmt].extension}")
-    try:
-        _write_file(tmp, image, fmt, metadata, quantization)
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    # The temporary name ends in the format's extension, so that nothing
+    # mistakes it for a finished image of another type
+    atomic_write(
+        path,
+        lambda tmp: _write_file(tmp, image, fmt, metadata, quantization),
+        suffix=FORMATS[fmt].extension,
+    )
 
 
 def encode_image(
@@ -303,6 +340,8 @@ def _read_file(path: str, fmt: str) -> tuple[np.ndarray, dict]:
         if pixels is None:
             raise ValueError(f"{fmt}: cannot read {path!r}: {inp.geterror()}")
         metadata = {attr.name: attr.value for attr in spec.extra_attribs}
+        if fmt in ("tiff", "jpg"):
+            metadata = _unpack_custom(metadata)
     finally:
         inp.close()
     pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)

@@ -188,7 +188,7 @@ def test_metadata_png_keeps_everything_as_strings(tmp_path):
 
 
 @pytest.mark.parametrize("fmt", ["tiff", "jpg"])
-def test_metadata_tiff_jpeg_keep_standard_tags(fmt, tmp_path):
+def test_metadata_tiff_jpeg_keep_standard_tags_and_render_settings(fmt, tmp_path):
     path = tmp_path / f"out{FORMATS[fmt].extension}"
     metadata = dict(METADATA, ImageDescription="a test render", Copyright="nobody")
     write_image(path, _float_image(), metadata=metadata)
@@ -198,8 +198,25 @@ def test_metadata_tiff_jpeg_keep_standard_tags(fmt, tmp_path):
         assert md["jpeg:subsampling"] == "4:4:4"
     assert md["ImageDescription"] == "a test render"
     assert md["Copyright"] == "nobody"
-    # Documented limitation: custom keys are dropped by these formats.
-    assert "brass:scene_sha256" not in md
+    # The render settings read back with their types, as from EXR
+    for key in ("brass:scene_sha256", "brass:kernel", "brass:samples_per_pixel", "brass:exposure"):
+        assert md[key] == METADATA[key]
+        assert type(md[key]) is type(METADATA[key])
+
+
+@pytest.mark.parametrize("fmt", ["tiff", "jpg"])
+def test_metadata_tiff_jpeg_without_description_adds_none(fmt):
+    data = encode_image(_float_image(), fmt, metadata={"brass:kernel": "k", "Software": "s"})
+    _, md = read_image(data)
+    assert md["brass:kernel"] == "k" and md["Software"] == "s"
+    assert "ImageDescription" not in md and "brass_metadata" not in md
+
+
+@pytest.mark.parametrize("fmt", ["tiff", "jpg"])
+def test_metadata_tiff_jpeg_plain_description_that_looks_like_json(fmt):
+    for text in ("{not json", '{"a": 1}'):
+        _, md = read_image(encode_image(_float_image(), fmt, metadata={"ImageDescription": text}))
+        assert md["ImageDescription"] == text
 
 
 def test_metadata_rejects_bad_values(tmp_path):
