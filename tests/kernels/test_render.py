@@ -14,16 +14,21 @@ Tolerances (stated once, used below):
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
+import re
 
 import numpy as np
+import pyopencl as cl
 import pytest
 
+from kernels import abi
 from kernels.image import encode_image, read_image
-from kernels.program import Features
+from kernels.program import Features, build_program
 from kernels.reference import primary_hits as reference_hits
 from kernels.reference import render_reference
+from kernels.render import scene_features
 from kernels.scene import parse_scene
 from tests.conftest import EXAMPLES, SHARED_SCENES
 
@@ -317,3 +322,44 @@ def test_primary_hits_match_reference(renderer, case):
     # Hit/miss and the primitive hit agree on all but silhouette-grazing pixels
     assert (ours != theirs).mean() <= 0.001
     assert set(np.unique(ours)) == set(np.unique(theirs))
+
+
+# One integrator: the plain build is its LANES = 1 brute-force form.
+# Tolerance: the same arithmetic per ray, but scalar and vector builtins
+# (exp2, log2, sqrt) may round differently by an ulp, so the images agree
+# within PLAIN_ATOL, far under 1/255; the primitive hit through each pixel
+# centre is the same.
+PLAIN_ATOL = 2e-5
+
+
+@pytest.mark.parametrize("precision", ["fp32", "fp64"])
+@pytest.mark.parametrize("case", ["spp 16 everything", "camera inside sphere"])
+def test_plain_build_matches_packet(renderer, case, precision):
+    doc = feature_scenes()[case]
+    doc["render"]["precision"] = precision
+    scene = parse_scene(doc)
+    plain = dataclasses.replace(scene_features(scene), packet=False)
+    assert plain.lanes == 1 and plain.block == (1, 1)
+    a = renderer.render(scene)
+    b = renderer.render(scene, features=plain)
+    assert b.stats["kernel"].endswith(" plain")
+    np.testing.assert_allclose(b.image, a.image, rtol=0, atol=PLAIN_ATOL)
+    np.testing.assert_array_equal(
+        renderer.primary_hits(scene, features=plain), renderer.primary_hits(scene)
+    )
+
+
+def test_kernel_parameters_come_from_the_abi_table(renderer):
+    feats = Features(spheres=True, planes=False, triangles=False)
+    # -cl-kernel-arg-info makes the names of the built kernel's parameters queryable
+    program, _ = build_program(renderer.context, feats, extra_options=("-cl-kernel-arg-info",))
+    for name, table in (("render", abi.RENDER), ("primary_hits", abi.PRIMARY_HITS)):
+        kernel = cl.Kernel(program, name)
+        names = [kernel.get_arg_info(i, cl.kernel_arg_info.NAME) for i in range(kernel.num_args)]
+        assert names == [p.name for p in table]
+
+
+def test_build_options_are_numbers_only():
+    for feats in (Features(), Features(fp64=True, robust=False), Features(packet=False)):
+        for option in feats.build_options():
+            assert re.fullmatch(r"-D[A-Z0-9_]+=[0-9.e+-]+", option), option
