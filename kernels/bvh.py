@@ -4,14 +4,15 @@ Two builders, chosen by size so that the build stays a small part of the
 render time (it is counted in it):
 
 * up to ``MEDIAN_LIMIT`` primitives, a top-down median split on the longest
-  axis of the centroids (a node at a time in Python: about 2 ms for 100
-  primitives, 0.9 s for 10^5);
+  axis of the centroids (a node at a time in Python, so its cost grows
+  with the node count);
 * above it, a vectorised Morton build: sort the primitives along a Morton
   curve of their centroids, cut the sorted list into leaves, then pair
-  neighbouring nodes level by level up to the root (LBVH-style; 36 ms for
-  10^5).  Its tree traversed about 20 % slower than the median split's on
-  the many-spheres benchmark, so it is used only where the median build
-  would cost more than that.
+  neighbouring nodes level by level up to the root (LBVH-style).  Its tree
+  is traversed more slowly than the median split's, so it is used only
+  where the median build would cost more than that.
+
+The kernel's leaf test takes ``LEAF_SIZE`` from here (``kernels.abi``).
 
 Node 0 is the root; each node's ``link``:
 
@@ -42,16 +43,6 @@ class Bvh:
     lo: np.ndarray  # (nodes, 3) float64
     hi: np.ndarray  # (nodes, 3) float64
     link: np.ndarray  # (nodes, 2) int32, see the module docstring
-
-    def depth(self) -> int:
-        """Levels from the root to the deepest leaf."""
-        depth, frontier = 0, [0]
-        while frontier:
-            depth += 1
-            links = self.link[frontier]
-            inner = links[links[:, 1] < 0]
-            frontier = np.concatenate([inner[:, 0], -inner[:, 1]]).tolist()
-        return depth
 
 
 def _morton(points: np.ndarray) -> np.ndarray:

@@ -5,7 +5,7 @@ With both PoCL builds installed (Debian's ``pocl-opencl-icd`` and PyPI's
 on the ICD loader; a list index would pick either.  ``select_device("skylake")``
 takes the first device whose "platform: device" text contains the string
 (case-insensitively); without a name the best CPU device is chosen, Debian's
-PoCL first (it inlines OpenCL builtins and ran 1.4-1.6x faster here).
+PoCL first (it inlines OpenCL builtins; README.md gives the speed-up measured).
 """
 
 from __future__ import annotations

@@ -157,7 +157,7 @@ def quantize(image: np.ndarray, mode: str = "round") -> np.ndarray:
     # clamp(v, 0, 1) * 255 equals min(255, 255 * v) for v >= 0, so both modes clamp
     # first (no overflow for huge values); clip keeps NaN, which becomes 0.
     # NOTE: float64, in place: 255 * a float32 is exact in float64, so the rounding
-    # is the real round(255 v); one buffer halves the time (38 ms against 72 at 1080p)
+    # is the real round(255 v); working in one buffer avoids a second full-size copy
     v = image.astype(np.float64)
     np.clip(v, 0.0, 1.0, out=v)
     v *= 255.0

@@ -55,10 +55,9 @@ _TILE_PIXELS = 1 << 18
 
 
 # One fixed work-group size: PoCL compiles a work-group function per local
-# size at the first launch (0.2-0.3 s here), so letting it choose by image
-# size would pay that for every new resolution.  Sizes from 1 to 32 work-items
-# measured the same speed.  The global size is padded to a multiple (the
-# kernels ignore work-items past the image).
+# size at the first launch, so letting it choose by image size would pay
+# that for every new resolution (docs/design.md has the measurements).  The
+# global size is padded to a multiple (the kernel ignores pixels past the image).
 LOCAL_SIZE = (8, 1)
 
 

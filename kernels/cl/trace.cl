@@ -55,10 +55,10 @@ inline MaterialV fetch_materials(global const real4 *materials, intv mat, rmask 
 }
 
 /* max(0, x)^n for each lane, with max(0, x)^0 = 1.
- * NOTE: computed as exp2(n log2 x), not pow: PoCL 3.1's vector pow is 4x
- * slower here, and its double8 pow returns inf or garbage for the lanes
- * with x < 0.5 whenever another lane is 0 (measured by benchmarks/breakdown.py;
- * scalar and float16 pow are right).  x is floored at
+ * NOTE: computed as exp2(n log2 x), not pow: PoCL 3.1's vector pow is
+ * slower, and its double8 pow returns inf or garbage for the lanes with
+ * x < 0.5 whenever another lane is 0 (docs/design.md; benchmarks/breakdown.py
+ * shows both).  x is floored at
  * the smallest normal so no infinity arises (safe under fast-math), and
  * max(0, x) = 0 is given its exact 0.
  * When the packet shares one exponent, lanes whose value would fall below
