@@ -219,106 +219,148 @@ def run(args) -> str:
     return report(args, renderer, rows, ref_seconds, (fm_ok, fm_n, fm_fails), total)
 
 
+def _intro(args, renderer, scenes, ref_seconds, total) -> None:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
+    ).stdout.strip()
+    print("```sh")
+    print(f"python -m benchmarks.speed_vs_error --width {args.width} --height {args.height} "
+          f"--runs {args.runs} --docs")  # fmt: skip
+    print("```")
+    print()
+    print(f"Run {datetime.date.today()}, commit `{commit}`, device "
+          f"`{renderer.device_name}`, {args.width}×{args.height}, whole run {total:.0f} s. "
+          f"Time: `stats['kernel_seconds']`, median of {args.runs} renders in one process "
+          "after a warm-up render that builds the program. Mrays/s: camera samples per "
+          "second (shadow and mirror rays not counted). Error: against "
+          f"`render_reference` at {args.ref_spp} spp (float64), on display values "
+          "clamp(v, 0, 1), over all pixels, so it includes the aliasing that fewer "
+          "samples leave. *generic* is `Features()` (every object kind compiled in, "
+          "shadows, depth and spp as kernel arguments), robust fp32; the others are "
+          "specialised to the scene. The reference took "
+          + ", ".join(f"{ref_seconds[s]:.0f} s ({s})" for s in scenes) + ".")  # fmt: skip
+    print()
+
+
+def _results_table(rows, scenes) -> None:
+    print("| scene | variant | spp | time (ms) | Mrays/s | RMSE | max (1/255) | > 2/255 |")
+    print("|---|---|---|---|---|---|---|---|")
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    for r in sorted(rows, key=lambda r: (scenes.index(r["scene"]), order[r["variant"]], r["spp"])):
+        print(f"| {r['scene']} | {r['variant']} | {r['spp']} | {r['seconds'] * 1e3:.1f} | "
+              f"{r['mrays']:.1f} | {r['rmse']:.2e} | {r['max'] * 255:.2f} | "
+              f"{r['beyond']:.3%} |")  # fmt: skip
+    print()
+    print(f"![speed against error]({PLOT.relative_to(DOCS.parent).as_posix()})")
+    print()
+
+
+def _ratio_table(ratio, pick, scenes) -> None:
+    print("Time relative to fp32 robust (geometric mean over the scenes and sample counts; "
+          "per scene at 16 spp in the other columns):")  # fmt: skip
+    print()
+    print("| variant | time / fp32 robust | " + " | ".join(scenes) + " |")
+    print("|---|---|" + "---|" * len(scenes))
+    for variant in VARIANTS:
+        if variant == "fp32 robust":
+            continue
+        per = [pick(s, variant, 16)["seconds"] / pick(s, "fp32 robust", 16)["seconds"]
+               for s in scenes]  # fmt: skip
+        print(f"| {variant} | {ratio(variant):.2f} | "
+              + " | ".join(f"{x:.2f}" for x in per) + " |")  # fmt: skip
+    print()
+
+
+def _pareto_front(rows, pick, scenes) -> dict:
+    """{spp: variants on the front}, after printing the note on it."""
+    front = {}
+    for s in scenes:
+        here = [r for r in rows if r["scene"] == s]
+        for r, on in zip(here, pareto([(r["seconds"], r["rmse"]) for r in here]), strict=True):
+            if on:
+                front.setdefault(r["spp"], set()).add(r["variant"])
+    spread = max(
+        max(x) / min(x) - 1
+        for s in scenes
+        for k in SPPS[:-1]
+        for x in [[pick(s, v, k)["rmse"] for v in VARIANTS if v != "fp32 naive"]]
+    )
+    print(f"**Pareto front** (rings in the plot). Below {max(SPPS)} spp the robust "
+          f"variants' RMSEs agree to within {spread:.1%} at each sample count (aliasing "
+          "dominates), so which of them lies on the front at a given spp is decided by "
+          "time alone, within the noise; the front steps from one sample count to the "
+          "next, and at the reference's own sample count the arithmetic separates fp64 "
+          "from fp32.")  # fmt: skip
+    print()
+    return front
+
+
 def report(args, renderer, rows, ref_seconds, fast_math, total) -> str:
     def pick(scene, variant, spp):
         return next(
             r for r in rows if (r["scene"], r["variant"], r["spp"]) == (scene, variant, spp)
         )
 
+    # Ratios against fp32 robust, geometric mean over scenes and spp
+    def ratio(variant):
+        return geomean(
+            pick(s, variant, k)["seconds"] / pick(s, "fp32 robust", k)["seconds"]
+            for s in scenes
+            for k in SPPS
+        )
+
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
     out = io.StringIO()
     with redirect_stdout(out):
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
-        ).stdout.strip()
-        print("```sh")
-        print(f"python -m benchmarks.speed_vs_error --width {args.width} --height {args.height} "
-              f"--runs {args.runs} --docs")  # fmt: skip
-        print("```")
-        print()
-        print(f"Run {datetime.date.today()}, commit `{commit}`, device "
-              f"`{renderer.device_name}`, {args.width}×{args.height}, whole run {total:.0f} s. "
-              f"Time: `stats['kernel_seconds']`, median of {args.runs} renders in one process "
-              "after a warm-up render that builds the program. Mrays/s: camera samples per "
-              "second (shadow and mirror rays not counted). Error: against "
-              f"`render_reference` at {args.ref_spp} spp (float64), on display values "
-              "clamp(v, 0, 1), over all pixels, so it includes the aliasing that fewer "
-              "samples leave. *generic* is `Features()` (every object kind compiled in, "
-              "shadows, depth and spp as kernel arguments), robust fp32; the others are "
-              "specialised to the scene. The reference took "
-              + ", ".join(f"{ref_seconds[s]:.0f} s ({s})" for s in scenes) + ".")  # fmt: skip
-        print()
-        print("| scene | variant | spp | time (ms) | Mrays/s | RMSE | max (1/255) | > 2/255 |")
-        print("|---|---|---|---|---|---|---|---|")
-        order = {v: i for i, v in enumerate(VARIANTS)}
-        for r in sorted(
-            rows, key=lambda r: (scenes.index(r["scene"]), order[r["variant"]], r["spp"])
-        ):
-            print(f"| {r['scene']} | {r['variant']} | {r['spp']} | {r['seconds'] * 1e3:.1f} | "
-                  f"{r['mrays']:.1f} | {r['rmse']:.2e} | {r['max'] * 255:.2f} | "
-                  f"{r['beyond']:.3%} |")  # fmt: skip
-        print()
-        print(f"![speed against error]({PLOT.relative_to(DOCS.parent).as_posix()})")
-        print()
-
-        # Ratios against fp32 robust, geometric mean over scenes and spp
-        def ratio(variant):
-            return geomean(
-                pick(s, variant, k)["seconds"] / pick(s, "fp32 robust", k)["seconds"]
-                for s in scenes
-                for k in SPPS
-            )
-
-        print("Time relative to fp32 robust (geometric mean over the scenes and sample counts; "
-              "per scene at 16 spp in the other columns):")  # fmt: skip
-        print()
-        print("| variant | time / fp32 robust | " + " | ".join(scenes) + " |")
-        print("|---|---|" + "---|" * len(scenes))
-        for variant in VARIANTS:
-            if variant == "fp32 robust":
-                continue
-            per = [pick(s, variant, 16)["seconds"] / pick(s, "fp32 robust", 16)["seconds"]
-                   for s in scenes]  # fmt: skip
-            print(f"| {variant} | {ratio(variant):.2f} | "
-                  + " | ".join(f"{x:.2f}" for x in per) + " |")  # fmt: skip
-        print()
+        _intro(args, renderer, scenes, ref_seconds, total)
+        _results_table(rows, scenes)
+        _ratio_table(ratio, pick, scenes)
         worst = max(r.get("vs_special", 0.0) for r in rows)
         print("**Specialised against generic.** Both kernels give the same image (largest "
               f"difference between them over every scene and spp: {worst:.1e}); the generic "
               f"one takes {ratio('fp32 generic'):.2f}× the specialised one's time.")  # fmt: skip
         print()
-        fm_ok, fm_n, fm_fails = fast_math
-        front = {}
-        for s in scenes:
-            here = [r for r in rows if r["scene"] == s]
-            for r, on in zip(here, pareto([(r["seconds"], r["rmse"]) for r in here]), strict=True):
-                if on:
-                    front.setdefault(r["spp"], set()).add(r["variant"])
-        spread = max(
-            max(x) / min(x) - 1
-            for s in scenes
-            for k in SPPS[:-1]
-            for x in [[pick(s, v, k)["rmse"] for v in VARIANTS if v != "fp32 naive"]]
-        )
-        print(f"**Pareto front** (rings in the plot). Below {max(SPPS)} spp the robust "
-              f"variants' RMSEs agree to within {spread:.1%} at each sample count (aliasing "
-              "dominates), so which of them lies on the front at a given spp is decided by "
-              "time alone, within the noise; the front steps from one sample count to the "
-              "next, and at the reference's own sample count the arithmetic separates fp64 "
-              "from fp32.")  # fmt: skip
-        print()
-        print(recommendation(ratio, pick, scenes, front, (fm_ok, fm_n, fm_fails), args.ref_spp))
+        front = _pareto_front(rows, pick, scenes)
+        print(recommendation(ratio, pick, scenes, front, fast_math, args.ref_spp))
     return out.getvalue()
+
+
+def _spread(pick, scenes, variant) -> str:
+    xs = [pick(s, variant, k)["seconds"] / pick(s, "fp32 robust", k)["seconds"]
+          for s in scenes for k in SPPS]  # fmt: skip
+    return f"{min(xs):.2f}–{max(xs):.2f} over the {len(xs)} points"
+
+
+def _fp64_line(ratio, pick, scenes, ref_spp) -> str:
+    fp64 = ratio("fp64")
+    r1 = [pick(s, "fp64", 1)["rmse"] / pick(s, "fp32 robust", 1)["rmse"] for s in scenes]
+    top = max(SPPS)
+    r64 = [(pick(s, "fp32 robust", top)["rmse"], pick(s, "fp64", top)["rmse"]) for s in scenes]
+    return (
+        f"- *fp32 by default, fp64 on request.* fp64 takes {fp64:.2f}× the time "
+        f"({_spread(pick, scenes, 'fp64')}). At 1 spp its RMSE is "
+        + ", ".join(f"{x:.3f}×" for x in r1)
+        + " fp32's ("
+        + ", ".join(scenes)
+        + "): aliasing, not arithmetic, is the error there. At "
+        + (
+            f"the reference's own {top} spp, where the sampling error vanishes, "
+            if top == ref_spp
+            else f"{top} spp "
+        )  # fmt: skip
+        + "the arithmetic shows: RMSE "
+        + ", ".join(f"{a:.1e} (fp32) against {b:.1e} (fp64)" for a, b in r64)
+        + ", all far below 1/255. With robust fp32 within bounds on every hard case, fp64 "
+        "stays the scene's `render.precision` option for inputs float32 cannot hold."
+    )
 
 
 def recommendation(ratio, pick, scenes, front, fast_math, ref_spp) -> str:
     fm_ok, fm_n, fm_fails = fast_math
-    fast, naive, fp64 = ratio("fp32 fast-math"), ratio("fp32 naive"), ratio("fp64")
+    fast, naive = ratio("fp32 fast-math"), ratio("fp32 naive")
 
     def spread(variant):
-        xs = [pick(s, variant, k)["seconds"] / pick(s, "fp32 robust", k)["seconds"]
-              for s in scenes for k in SPPS]  # fmt: skip
-        return f"{min(xs):.2f}–{max(xs):.2f} over the {len(xs)} points"
+        return _spread(pick, scenes, variant)
 
     lines = ["**Defaults, from these numbers.**", ""]
     t = "translated 1e4"
@@ -345,26 +387,7 @@ def recommendation(ratio, pick, scenes, front, fast_math, ref_spp) -> str:
         "compiler update could break it with no change of ours. If a later kernel gains "
         "more from it, switch it on; the hard-case tests of fast-math then guard it."
     )
-    r1 = [pick(s, "fp64", 1)["rmse"] / pick(s, "fp32 robust", 1)["rmse"] for s in scenes]
-    top = max(SPPS)
-    r64 = [(pick(s, "fp32 robust", top)["rmse"], pick(s, "fp64", top)["rmse"]) for s in scenes]
-    lines.append(
-        f"- *fp32 by default, fp64 on request.* fp64 takes {fp64:.2f}× the time "
-        f"({spread('fp64')}). At 1 spp its RMSE is "
-        + ", ".join(f"{x:.3f}×" for x in r1)
-        + " fp32's ("
-        + ", ".join(scenes)
-        + "): aliasing, not arithmetic, is the error there. At "
-        + (
-            f"the reference's own {top} spp, where the sampling error vanishes, "
-            if top == ref_spp
-            else f"{top} spp "
-        )  # fmt: skip
-        + "the arithmetic shows: RMSE "
-        + ", ".join(f"{a:.1e} (fp32) against {b:.1e} (fp64)" for a, b in r64)
-        + ", all far below 1/255. With robust fp32 within bounds on every hard case, fp64 "
-        "stays the scene's `render.precision` option for inputs float32 cannot hold."
-    )
+    lines.append(_fp64_line(ratio, pick, scenes, ref_spp))
     a, b, c = (pick("spheres-floor", "fp32 robust", k) for k in (1, 4, 16))
     lines.append(
         "- *Samples are the scene's choice (`samples_per_pixel`, default 1)*, and they are "
