@@ -4,7 +4,8 @@
 
 1. The 1920x1080 brass sphere against variants of itself that drop one
    part at a time (no objects, the sphere behind the camera, no light, a
-   dull material), for the packet kernel and the plain one-pixel kernel.
+   dull material), for the packet kernel and the plain build (one lane,
+   brute force).
 2. PoCL's vector ``pow`` against ``exp2(n * log2(x))`` on 16 float lanes,
    and a check of its ``double8`` ``pow`` against numpy.
 Times are minima over ``--runs`` (the machine is shared; the minimum is the
