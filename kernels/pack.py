@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,71 +43,87 @@ def _unit(v) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
-    """Flatten ``scene`` into float64 arrays for the kernel.
+class _Materials:
+    """The material rows, each material once, numbered in order of first use."""
 
-    With ``camera_relative`` every position is moved so that the camera sits
-    at the origin, in float64 before any rounding to float32: what is near
-    the camera is then near the origin, where float32 is densest.
-    """
-    cam = scene.camera
-    eye = np.asarray(cam.position, dtype=np.float64)
-    shift = eye if camera_relative else np.zeros(3)
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.names: dict[str, int] = {}
+        self.rows: list[list[float]] = []
 
-    names: dict[str, int] = {}
-    rows: list[list[float]] = []
-
-    def material_index(name: str) -> int:
-        if name not in names:
-            m = scene.material(name)
-            names[name] = len(names)
-            rows.extend(
+    def index(self, name: str) -> int:
+        if name not in self.names:
+            m = self.scene.material(name)
+            self.names[name] = len(self.names)
+            self.rows.extend(
                 [[*m.ambient, m.shininess], [*m.diffuse, m.reflectivity], [*m.specular, 0.0]]
             )
-        return names[name]
+        return self.names[name]
 
-    # Collect plain tuples in one pass; the arithmetic is vectorised below
-    spheres, sphere_mat, planes, plane_mat, tris, tri_mat = [], [], [], [], [], []
-    sphere_ids, plane_ids, tri_ids = [], [], []
+
+@dataclass
+class _Primitives:
+    """Plain tuples per kind, collected in one pass; the arithmetic is vectorised later."""
+
+    spheres: list = field(default_factory=list)
+    sphere_mat: list = field(default_factory=list)
+    sphere_ids: list = field(default_factory=list)
+    planes: list = field(default_factory=list)
+    plane_mat: list = field(default_factory=list)
+    plane_ids: list = field(default_factory=list)
+    tris: list = field(default_factory=list)
+    tri_mat: list = field(default_factory=list)
+    tri_ids: list = field(default_factory=list)
+
+
+def _collect(scene: Scene, materials: _Materials) -> _Primitives:
+    out = _Primitives()
     flat = 0  # the primitive's number in document order, meshes expanded
     for obj in scene.objects:
         if isinstance(obj, Sphere):
-            spheres.append((*obj.center, obj.radius))
-            sphere_mat.append(material_index(obj.material))
-            sphere_ids.append(flat)
+            out.spheres.append((*obj.center, obj.radius))
+            out.sphere_mat.append(materials.index(obj.material))
+            out.sphere_ids.append(flat)
             flat += 1
         elif isinstance(obj, Plane):
-            planes.append((*obj.point, *obj.normal))
-            plane_mat.append(material_index(obj.material))
-            plane_ids.append(flat)
+            out.planes.append((*obj.point, *obj.normal))
+            out.plane_mat.append(materials.index(obj.material))
+            out.plane_ids.append(flat)
             flat += 1
         else:
             assert isinstance(obj, (Mesh, Triangle))
             faces = obj.triangles() if isinstance(obj, Mesh) else [obj.vertices]
-            index = material_index(obj.material)
-            tris.extend(faces)
-            tri_mat.extend([index] * len(faces))
-            tri_ids.extend(range(flat, flat + len(faces)))
+            index = materials.index(obj.material)
+            out.tris.extend(faces)
+            out.tri_mat.extend([index] * len(faces))
+            out.tri_ids.extend(range(flat, flat + len(faces)))
             flat += len(faces)
+    return out
 
-    sph = np.zeros((len(spheres), 4))
-    if spheres:
-        sph[:] = spheres
+
+def _geometry(prims: _Primitives, shift: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(spheres, planes, triangles) in the kernel's layout, moved by -shift."""
+    sph = np.zeros((len(prims.spheres), 4))
+    if prims.spheres:
+        sph[:] = prims.spheres
         sph[:, :3] -= shift
-    pl = np.zeros((2 * len(planes), 4))
-    if planes:
-        raw = np.asarray(planes, dtype=np.float64)
+    pl = np.zeros((2 * len(prims.planes), 4))
+    if prims.planes:
+        raw = np.asarray(prims.planes, dtype=np.float64)
         pl[0::2, :3] = raw[:, :3] - shift
         pl[1::2, :3] = raw[:, 3:] / np.linalg.norm(raw[:, 3:], axis=1, keepdims=True)
-    tri = np.zeros((3 * len(tris), 4))
-    if tris:
-        v = np.asarray(tris, dtype=np.float64)  # (n, 3 vertices, 3)
+    tri = np.zeros((3 * len(prims.tris), 4))
+    if prims.tris:
+        v = np.asarray(prims.tris, dtype=np.float64)  # (n, 3 vertices, 3)
         e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         n = np.cross(e1, e2)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         tri[0::3, :3], tri[1::3, :3], tri[2::3, :3] = v[:, 0] - shift, e1, e2
         tri[0::3, 3], tri[1::3, 3], tri[2::3, 3] = n[:, 0], n[:, 1], n[:, 2]
+    return sph, pl, tri
 
+
+def _light_rows(scene: Scene, shift: np.ndarray) -> list:
     lights = []
     for light in scene.lights:
         intensity = [c * light.intensity for c in light.color]
@@ -115,14 +131,18 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
             lights += [[*(-_unit(light.direction)), 0.0], [*intensity, 0.0]]
         else:
             lights += [[*(np.asarray(light.position) - shift), 1.0], [*intensity, 0.0]]
+    return lights
 
-    # Build the camera frame of scene.md in float64
+
+def _camera_rows(scene: Scene, eye: np.ndarray, shift: np.ndarray) -> list:
+    """The camera frame of scene.md in float64, then background and ambient light."""
+    cam = scene.camera
     forward = _unit(np.subtract(cam.look_at, cam.position))
     right = _unit(np.cross(forward, cam.up))
     true_up = np.cross(right, forward)
     h = math.tan(math.radians(cam.fov_y) / 2)
     aspect = cam.width / cam.height
-    camera = [
+    return [
         [*(eye - shift), 0.0],
         [*forward, 0.0],
         [*(right * h * aspect), 0.0],
@@ -131,6 +151,20 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
         [*scene.ambient_light, 0.0],
     ]
 
+
+def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
+    """Flatten ``scene`` into float64 arrays for the kernel.
+
+    With ``camera_relative`` every position is moved so that the camera sits
+    at the origin, in float64 before any rounding to float32: what is near
+    the camera is then near the origin, where float32 is densest.
+    """
+    eye = np.asarray(scene.camera.position, dtype=np.float64)
+    shift = eye if camera_relative else np.zeros(3)
+    materials = _Materials(scene)
+    prims = _collect(scene, materials)
+    sph, pl, tri = _geometry(prims, shift)
+
     def arr(x, width=4):
         return np.asarray(x, dtype=np.float64).reshape(-1, width)
 
@@ -138,8 +172,9 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
         return np.asarray(x, dtype=np.int32)
 
     return Packed(
-        sph, idx(sphere_mat), pl, idx(plane_mat), tri, idx(tri_mat),
-        arr(rows), arr(lights), arr(camera), idx(sphere_ids), idx(plane_ids), idx(tri_ids),
+        sph, idx(prims.sphere_mat), pl, idx(prims.plane_mat), tri, idx(prims.tri_mat),
+        arr(materials.rows), arr(_light_rows(scene, shift)), arr(_camera_rows(scene, eye, shift)),
+        idx(prims.sphere_ids), idx(prims.plane_ids), idx(prims.tri_ids),
     )  # fmt: skip
 
 

@@ -105,7 +105,78 @@ inline realv phong_spec(v3 r, v3 v, realv n, rmask live, int uniform) {
 #endif
 }
 
-/* Trace one packet of camera rays through up to DEPTH_LIMIT mirror bounces. */
+/* A hit point and its frame. */
+typedef struct {
+    v3 p;              // the point (snapped onto a plane's or triangle's plane)
+    v3 ng;             // the outward geometric normal, unit length
+    v3 n;              // the shading normal, facing the incoming ray (n.d <= 0)
+    rmask is_sphere;
+} Surface;
+
+/* The surface each lane's ray o + t d hit (hit->kind != KIND_NONE where used). */
+inline Surface surface_at(const HitV *hit, v3 o, v3 d) {
+    Surface sf;
+    v3 p = v3_mad(d, hit->t, o);
+    rmask is_sphere = RMASK(hit->kind == KIND_SPHERE);
+    v3 c = v3_make(hit->gx, hit->gy, hit->gz);
+    realv inv_r = SPLAT(1) / SEL(SPLAT(1), hit->gw, is_sphere);
+    v3 ng = v3_select(c, v3_scale(v3_sub(p, c), inv_r), is_sphere);
+#if BRASS_ROBUST
+    // Snap a plane's or triangle's hit onto its plane: o + t d carries t's rounding,
+    // 1/sin(angle) ulps on a sliver triangle, more than the ulp offset covers
+    // (a sliver's coplanar neighbour then shadows it)
+    p = v3_sub(p, v3_scale(c, SEL(v3_dot(c, p) - hit->gw, SPLAT(0), is_sphere)));
+#endif
+    rmask back = v3_dot(ng, d) > SPLAT(0);
+    sf.p = p;
+    sf.ng = ng;
+    sf.n = v3_select(ng, v3_neg(ng), back);
+    sf.is_sphere = is_sphere;
+    return sf;
+}
+
+/* The ambient term and each visible light's diffuse and specular terms at
+ * the active lanes' surfaces, seen along d. */
+inline v3 shade(const Geometry *g, global const real4 *lights, int n_lights, real3 ambient,
+                const HitV *hit, const Surface *sf, v3 d, const MaterialV *s, rmask active,
+                int uniform, int shadows) {
+    v3 p = sf->p, ng = sf->ng, n = sf->n;
+    v3 v = v3_neg(d);
+    v3 sum = v3_make(ambient.x * s->ka_r, ambient.y * s->ka_g, ambient.z * s->ka_b);
+    for (int li = 0; li < LIGHT_COUNT(n_lights); ++li) {
+        real4 lp = lights[2 * li];
+        real3 intensity = lights[2 * li + 1].xyz;
+        int is_point = lp.w != R(0);
+        v3 to_light = is_point ? v3_neg(v3_subs(p, lp.xyz)) : v3_splat(lp.xyz);
+        realv dist = sqrt(v3_dot(to_light, to_light));
+        // A point light exactly at p has no direction: it adds nothing
+        rmask lit = active & (dist > SPLAT(0));
+        v3 l = v3_scale(to_light, SPLAT(1) / dist);
+        realv ndl = v3_dot(n, l);
+        lit &= ndl > SPLAT(0);
+        if (!ANY(lit)) continue;
+        if (CAST_SHADOWS) {
+            // Stop short of the light by pbrt's ShadowEpsilon, or go on forever
+            realv t_max = is_point ? (R(1) - R(SHADOW_EPSILON)) * dist : SPLAT(T_FAR);
+            rmask inward = v3_dot(l, ng) < SPLAT(0);
+            SkipV self = {hit->kind, hit->index, IMASK(sf->is_sphere & inward)};
+            v3 origin = offset_ray(p, v3_select(ng, v3_neg(ng), inward));
+            HitV sh = no_hit(SEL(SPLAT(-1), t_max, lit));
+            rmask blocked = (rmask)(0);
+            intersect(g, &sh, origin, l, self, 1, &blocked);
+            lit &= NOT(blocked);
+            if (!ANY(lit)) continue;
+        }
+        v3 r = v3_sub(v3_scale(n, R(2) * ndl), l);
+        realv spec = phong_spec(r, v, s->shin, lit, uniform);
+        sum.x += SEL(SPLAT(0), intensity.x * (s->kd_r * ndl + s->ks_r * spec), lit);
+        sum.y += SEL(SPLAT(0), intensity.y * (s->kd_g * ndl + s->ks_g * spec), lit);
+        sum.z += SEL(SPLAT(0), intensity.z * (s->kd_b * ndl + s->ks_b * spec), lit);
+    }
+    return sum;
+}
+
+/* Trace each lane's camera ray through up to DEPTH_LIMIT mirror bounces. */
 inline v3 trace(const Geometry *g, global const real4 *materials, global const real4 *lights,
                 int n_lights, real3 background, real3 ambient, v3 o, v3 d, int max_depth,
                 int shadows) {
@@ -128,71 +199,25 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
         active = hitm;
         if (!ANY(active)) break;
 
-        // Build the shading frame; N faces the incoming ray (N.d <= 0)
         int distinct;
         MaterialV s = fetch_materials(materials, hit.mat, active, &distinct);
-        int uniform = distinct == 1;
-        v3 p = v3_mad(d, hit.t, o);
-        rmask is_sphere = RMASK(hit.kind == KIND_SPHERE);
-        v3 c = v3_make(hit.gx, hit.gy, hit.gz);
-        realv inv_r = SPLAT(1) / SEL(SPLAT(1), hit.gw, is_sphere);
-        v3 ng = v3_select(c, v3_scale(v3_sub(p, c), inv_r), is_sphere);
-#if BRASS_ROBUST
-        // Snap a plane's or triangle's hit onto its plane: o + t d carries t's rounding,
-        // 1/sin(angle) ulps on a sliver triangle, more than the ulp offset below covers
-        // (a sliver's coplanar neighbour then shadows it)
-        p = v3_sub(p, v3_scale(c, SEL(v3_dot(c, p) - hit.gw, SPLAT(0), is_sphere)));
-#endif
-        rmask back = v3_dot(ng, d) > SPLAT(0);
-        v3 n = v3_select(ng, v3_neg(ng), back);
-        v3 v = v3_neg(d);
-
-        // Sum the ambient term and each visible light's diffuse and specular terms
-        v3 shade = v3_make(ambient.x * s.ka_r, ambient.y * s.ka_g, ambient.z * s.ka_b);
-        for (int li = 0; li < LIGHT_COUNT(n_lights); ++li) {
-            real4 lp = lights[2 * li];
-            real3 intensity = lights[2 * li + 1].xyz;
-            int is_point = lp.w != R(0);
-            v3 to_light = is_point ? v3_neg(v3_subs(p, lp.xyz)) : v3_splat(lp.xyz);
-            realv dist = sqrt(v3_dot(to_light, to_light));
-            // A point light exactly at p has no direction: it adds nothing
-            rmask lit = active & (dist > SPLAT(0));
-            v3 l = v3_scale(to_light, SPLAT(1) / dist);
-            realv ndl = v3_dot(n, l);
-            lit &= ndl > SPLAT(0);
-            if (!ANY(lit)) continue;
-            if (CAST_SHADOWS) {
-                // Stop short of the light by pbrt's ShadowEpsilon, or go on forever
-                realv t_max = is_point ? (R(1) - R(SHADOW_EPSILON)) * dist : SPLAT(T_FAR);
-                rmask inward = v3_dot(l, ng) < SPLAT(0);
-                SkipV self = {hit.kind, hit.index, IMASK(is_sphere & inward)};
-                v3 origin = offset_ray(p, v3_select(ng, v3_neg(ng), inward));
-                HitV sh = no_hit(SEL(SPLAT(-1), t_max, lit));
-                rmask blocked = (rmask)(0);
-                intersect(g, &sh, origin, l, self, 1, &blocked);
-                lit &= NOT(blocked);
-                if (!ANY(lit)) continue;
-            }
-            v3 r = v3_sub(v3_scale(n, R(2) * ndl), l);
-            realv spec = phong_spec(r, v, s.shin, lit, uniform);
-            shade.x += SEL(SPLAT(0), intensity.x * (s.kd_r * ndl + s.ks_r * spec), lit);
-            shade.y += SEL(SPLAT(0), intensity.y * (s.kd_g * ndl + s.ks_g * spec), lit);
-            shade.z += SEL(SPLAT(0), intensity.z * (s.kd_b * ndl + s.ks_b * spec), lit);
-        }
-        colour.x += SEL(SPLAT(0), weight.x * shade.x, active);
-        colour.y += SEL(SPLAT(0), weight.y * shade.y, active);
-        colour.z += SEL(SPLAT(0), weight.z * shade.z, active);
+        Surface sf = surface_at(&hit, o, d);
+        v3 lit = shade(g, lights, n_lights, ambient, &hit, &sf, d, &s, active, distinct == 1,
+                       shadows);
+        colour.x += SEL(SPLAT(0), weight.x * lit.x, active);
+        colour.y += SEL(SPLAT(0), weight.y * lit.y, active);
+        colour.z += SEL(SPLAT(0), weight.z * lit.z, active);
 
         // Follow the mirror ray while its weight and the depth budget allow
         active &= s.kr > SPLAT(0);
         if (depth == DEPTH_LIMIT || !ANY(active)) break;
         weight = v3_scale(weight, s.kr);
-        d = v3_sub(d, v3_scale(n, R(2) * v3_dot(d, n)));
-        rmask inward = v3_dot(d, ng) < SPLAT(0);
+        d = v3_sub(d, v3_scale(sf.n, R(2) * v3_dot(d, sf.n)));
+        rmask inward = v3_dot(d, sf.ng) < SPLAT(0);
         skip.kind = hit.kind;
         skip.index = hit.index;
-        skip.far_only = IMASK(is_sphere & inward);
-        o = offset_ray(p, v3_select(ng, v3_neg(ng), inward));
+        skip.far_only = IMASK(sf.is_sphere & inward);
+        o = offset_ray(sf.p, v3_select(sf.ng, v3_neg(sf.ng), inward));
     }
     return colour;
 }
