@@ -18,18 +18,36 @@ from functools import cache
 from importlib import resources
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
     Field,
+    PlainSerializer,
+    PlainValidator,
+    PrivateAttr,
     Strict,
     TypeAdapter,
     ValidationError,
     field_validator,
     model_validator,
 )
+from pydantic.json_schema import WithJsonSchema
 from pydantic_core import PydanticCustomError
+
+from kernels.scene_arrays import (
+    PARALLEL_EPS,
+    MeshArrays,
+    apply_transform,
+    check_transform,
+    first_bad_index,
+    index_array,
+    normal_transform,
+    vector_array,
+)
+from kernels.scene_errors import FieldError, PathError, SceneError, errors_of, shown
 
 __all__ = [
     "Camera",
@@ -45,7 +63,9 @@ __all__ = [
     "SceneError",
     "SceneLimits",
     "Sphere",
+    "Transform",
     "Triangle",
+    "check_limits",
     "parse_scene",
     "presets",
     "scene_json_schema",
@@ -109,7 +129,7 @@ def _cross(a, b) -> tuple[float, float, float]:
 
 # Relative tolerance below which two directions count as parallel and a
 # triangle as degenerate (|a x b| <= _PARALLEL_EPS * |a| |b|).
-_PARALLEL_EPS = 1e-12
+_PARALLEL_EPS = PARALLEL_EPS
 
 
 class _Model(BaseModel):
@@ -132,11 +152,11 @@ class Camera(_Model):
     def _check_frame(self) -> Camera:
         forward = _sub(self.look_at, self.position)
         if _norm(forward) == 0.0:
-            raise _PathError("look_at", "must differ from camera.position")
+            raise PathError("look_at", "must differ from camera.position")
         if _norm(self.up) == 0.0:
-            raise _PathError("up", "must be non-zero")
+            raise PathError("up", "must be non-zero")
         if _norm(_cross(forward, self.up)) <= _PARALLEL_EPS * _norm(forward) * _norm(self.up):
-            raise _PathError("up", "must not be parallel to look_at - position")
+            raise PathError("up", "must not be parallel to look_at - position")
         return self
 
 
@@ -177,11 +197,31 @@ class Material(_Model):
 # Objects
 
 
+def _rows_of_4(v: Any) -> Any:
+    sized = hasattr(v, "__len__") and not isinstance(v, (str, bytes, dict))
+    if not sized or len(v) != 4:
+        got = f"{len(v)} items" if sized else _json_type(v)
+        raise PydanticCustomError("quad", f"must be a row of 4 numbers [a, b, c, t], got {got}")
+    return v
+
+
+_Row = Annotated[tuple[Real, Real, Real, Real], BeforeValidator(_rows_of_4)]
+Transform = Annotated[
+    tuple[_Row, _Row, _Row],
+    _triple("rows of 4 numbers (a 3 × 4 row-major affine matrix)"),
+    AfterValidator(check_transform),
+]
+"""An affine map [[a, b, c, tx], [d, e, f, ty], [g, h, i, tz]]: p → M·p + t, M invertible."""
+
+
 class Sphere(_Model):
+    """A sphere; under ``transform`` its image, an ellipsoid when the scale is not uniform."""
+
     type: Literal["sphere"]
     center: Vec3
     radius: Annotated[Real, Field(gt=0)]
     material: Name
+    transform: Transform | None = None
 
 
 class Plane(_Model):
@@ -203,10 +243,17 @@ def _degenerate(v0, v1, v2) -> bool:
     return _norm(_cross(e1, e2)) <= _PARALLEL_EPS * _norm(e1) * _norm(e2) or _norm(e1) == 0.0
 
 
+def _finite_image(transform, points: np.ndarray) -> None:
+    """Refuse a transform that sends a vertex to a non-finite coordinate (overflow)."""
+    if transform is not None and not np.isfinite(apply_transform(transform, points)).all():
+        raise PathError("transform", "maps a vertex to a coordinate beyond the float64 range")
+
+
 class Triangle(_Model):
     type: Literal["triangle"]
     vertices: Annotated[tuple[Vec3, Vec3, Vec3], _triple("vertices")]
     material: Name
+    transform: Transform | None = None
 
     @field_validator("vertices")
     @classmethod
@@ -215,33 +262,189 @@ class Triangle(_Model):
             raise ValueError("triangle is degenerate (its vertices are collinear or repeated)")
         return v
 
-
-class Mesh(_Model):
-    """An indexed triangle mesh.  Zero-area faces are dropped (they are invisible)."""
-
-    type: Literal["mesh"]
-    vertices: Annotated[list[Vec3], Field(min_length=3)]
-    faces: Annotated[
-        list[Annotated[tuple[Int, Int, Int], _triple("vertex indices")]], Field(min_length=1)
-    ]
-    material: Name
-
     @model_validator(mode="after")
-    def _check_faces(self) -> Mesh:
-        n = len(self.vertices)
-        for i, face in enumerate(self.faces):
-            for j, index in enumerate(face):
-                if not 0 <= index < n:
-                    raise _PathError(
-                        f"faces[{i}][{j}]", f"index {index} is out of range (0 ≤ index < {n})"
-                    )
+    def _check_image(self) -> Triangle:
+        _finite_image(self.transform, np.array(self.vertices, np.float64))
         return self
 
+    def world_vertices(self) -> np.ndarray:
+        """The three vertices (3, 3) in float64 after ``transform``."""
+        return apply_transform(self.transform, np.array(self.vertices, np.float64))
+
+
+def _array_schema(what: str, item: dict) -> WithJsonSchema:
+    return WithJsonSchema(
+        {
+            "type": "array",
+            "description": what,
+            "items": {"type": "array", "items": item, "minItems": 3, "maxItems": 3},
+        }
+    )
+
+
+def _as_list(a: np.ndarray | None) -> list | None:
+    return None if a is None else a.tolist()
+
+
+_NUMBER = {"type": "number"}
+Vectors = Annotated[
+    Any,
+    PlainValidator(vector_array),
+    PlainSerializer(_as_list),
+    _array_schema("a list of vec3, read into a float64 array", _NUMBER),
+]
+Indices = Annotated[
+    Any,
+    PlainValidator(index_array),
+    PlainSerializer(_as_list),
+    _array_schema("a list of faces, each 3 vertex indices (0-based)", {"type": "integer"}),
+]
+AssetId = Annotated[
+    str,
+    Strict(),
+    Field(pattern=r"^sha256:[0-9a-f]{64}$", description="content hash of an uploaded mesh file"),
+]
+MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb")
+MeshPath = Annotated[
+    str,
+    Strict(),
+    Field(
+        max_length=255,
+        pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*(/[A-Za-z0-9_][A-Za-z0-9_.\-]*)*$",
+        description="a path relative to the scene file's folder: no leading /, no .. or hidden parts",
+    ),
+]
+
+
+class Mesh(_Model):
+    """An indexed triangle mesh, inline or from a file.  Zero-area faces are dropped.
+
+    Exactly one source: ``vertices`` + ``faces`` (+ optional ``normals``), ``asset``
+    or ``file``.  A file or asset mesh has no arrays until
+    :func:`kernels.meshio.resolve_meshes` reads it (:attr:`resolved` says so).
+    """
+
+    type: Literal["mesh"]
+    vertices: Vectors = None
+    faces: Indices = None
+    normals: Vectors = None
+    asset: AssetId | None = None
+    file: MeshPath | None = None
+    transform: Transform | None = None
+    material: Name
+
+    _arrays: MeshArrays | None = PrivateAttr(default=None)
+
+    @model_validator(mode="after")
+    def _check_arrays(self) -> Mesh:
+        _check_source(self)
+        if self.vertices is None:
+            return self
+        n, m = len(self.vertices), len(self.faces)
+        if n < 3:
+            raise PathError("vertices", f"must have at least 3 items, got {n}")
+        if m < 1:
+            raise PathError("faces", "must have at least 1 items")
+        bad = first_bad_index(self.faces, n)
+        if bad is not None:
+            i, j = bad
+            index = int(self.faces[i, j])
+            raise PathError(f"faces[{i}][{j}]", f"index {index} is out of range (0 ≤ index < {n})")
+        if self.normals is not None:
+            _check_normals(self.normals, n)
+        _finite_image(self.transform, self.vertices)
+        self._arrays = MeshArrays.build(self.vertices, self.faces, self.normals)
+        return self
+
+    def with_arrays(self, arrays: MeshArrays) -> Mesh:
+        """This file or asset mesh with the arrays read from its file (already checked)."""
+        if arrays.normals is not None and not np.isfinite(arrays.normals).all():
+            raise ValueError("normals must be finite")
+        _finite_image(self.transform, arrays.vertices)
+        mesh = self.model_copy()
+        mesh._arrays = arrays
+        return mesh
+
+    @property
+    def resolved(self) -> bool:
+        return self._arrays is not None
+
+    @property
+    def arrays(self) -> MeshArrays:
+        """The shape in object space; raises for a file or asset mesh not yet read."""
+        if self._arrays is None:
+            source = f"file {self.file!r}" if self.file else f"asset {self.asset}"
+            raise ValueError(
+                f"the mesh's {source} has not been read: call kernels.meshio.resolve_meshes first"
+            )
+        return self._arrays
+
+    @property
+    def shape_key(self) -> str:
+        """Equal for meshes of one shape (instances): the asset id or a hash of the arrays."""
+        if self._arrays is None:
+            return self.asset or f"file:{self.file}"
+        return self._arrays.key
+
+    def triangle_array(self) -> np.ndarray:
+        """Non-degenerate faces as float64 (k, 3 vertices, 3) after ``transform``, in face order."""
+        arr = self.arrays
+        world = apply_transform(self.transform, arr.vertices)
+        return world[arr.faces[arr.kept]]
+
+    def normal_array(self) -> np.ndarray | None:
+        """Per-corner vertex normals (k, 3, 3) of the kept faces, transformed and unit, or None."""
+        arr = self.arrays
+        if arr.normals is None:
+            return None
+        n = normal_transform(self.transform, arr.normals)
+        n = n / np.linalg.norm(n, axis=1, keepdims=True)
+        return n[arr.faces[arr.kept]]
+
     def triangles(self) -> list[tuple[Vec3, Vec3, Vec3]]:
-        """The mesh's non-degenerate faces as vertex triples."""
-        vs = self.vertices
-        tris = [(vs[a], vs[b], vs[c]) for a, b, c in self.faces]
-        return [t for t in tris if not _degenerate(*t)]
+        """The non-degenerate faces as vertex triples (tuples), as ``triangle_array()``.
+
+        Kept for callers that want plain tuples; array code should use
+        :meth:`triangle_array`, which has no per-face Python work.
+        """
+        return [tuple(map(tuple, t)) for t in self.triangle_array().tolist()]
+
+
+def _check_source(mesh: Mesh) -> None:
+    inline = mesh.vertices is not None or mesh.faces is not None
+    sources = [name for name, on in (("asset", mesh.asset), ("file", mesh.file)) if on]
+    if inline:
+        sources.insert(0, "vertices")
+    if len(sources) > 1:
+        raise PathError(
+            sources[1],
+            f"a mesh takes one source: {' or '.join(sources)} given; keep vertices + faces, "
+            "asset or file",
+        )
+    if not sources:
+        raise PathError(
+            "vertices", "is required (or give faces with it, or name an asset or a file instead)"
+        )
+    if inline and (mesh.vertices is None or mesh.faces is None):
+        missing = "faces" if mesh.faces is None else "vertices"
+        raise PathError(
+            missing, "is required with " + ("vertices" if missing == "faces" else "faces")
+        )
+    if not inline and mesh.normals is not None:
+        raise PathError(
+            "normals", "only goes with inline vertices: a file's normals come from the file"
+        )
+    if mesh.file and not mesh.file.lower().endswith(MESH_SUFFIXES):
+        raise PathError("file", f"must end in one of {', '.join(MESH_SUFFIXES)}")
+
+
+def _check_normals(normals: np.ndarray, n: int) -> None:
+    if len(normals) != n:
+        raise PathError("normals", f"has {len(normals)} vectors: give one per vertex ({n})")
+    zero = ~np.any(normals != 0.0, axis=1)
+    if zero.any():
+        i = int(np.argmax(zero))
+        raise PathError(f"normals[{i}]", "must be non-zero (a vertex normal gives a direction)")
 
 
 SceneObject = Annotated[Sphere | Plane | Triangle | Mesh, Field(discriminator="type")]
@@ -277,7 +480,7 @@ class Output(_Model):
 
 def _version_int(v: Any) -> Any:
     if isinstance(v, bool) or not isinstance(v, int):
-        raise PydanticCustomError("version", f"must be the integer 1, got {_shown(v)}")
+        raise PydanticCustomError("version", f"must be the integer 1, got {shown(v)}")
     return v
 
 
@@ -302,7 +505,7 @@ class Scene(_Model):
         ]
         if unknown:
             own = ", ".join(sorted(self.materials)) or "none"
-            raise _PathError(
+            raise PathError(
                 [
                     (
                         path,
@@ -324,10 +527,27 @@ class Scene(_Model):
     def pixel_samples(self) -> int:
         return self.camera.width * self.camera.height * self.render.samples_per_pixel
 
+    def shapes(self) -> dict[str, Mesh]:
+        """One mesh per shape key (instances of a shape share one entry), in document order."""
+        out: dict[str, Mesh] = {}
+        for obj in self.objects:
+            if isinstance(obj, Mesh):
+                out.setdefault(obj.shape_key, obj)
+        return out
+
     @property
     def primitive_count(self) -> int:
-        """Spheres, planes and triangles, each mesh face counted."""
-        return sum(len(o.faces) if isinstance(o, Mesh) else 1 for o in self.objects)
+        """Spheres, planes and triangles, plus each shape's faces as written, counted once.
+
+        A file or asset mesh not yet read counts 0 faces; the resolver checks again.
+        """
+        simple = sum(1 for o in self.objects if not isinstance(o, Mesh))
+        return simple + sum(len(m.arrays.faces) for m in self.shapes().values() if m.resolved)
+
+    @property
+    def vertex_count(self) -> int:
+        """Each shape's vertices counted once (file or asset meshes once read)."""
+        return sum(len(m.arrays.vertices) for m in self.shapes().values() if m.resolved)
 
 
 # ---------------------------------------------------------------------------
@@ -346,141 +566,19 @@ def presets() -> dict[str, Material]:
 
 
 @dataclass(frozen=True)
-class FieldError:
-    path: str
-    message: str
+class SceneLimits:
+    """Sizes a scene may reach; the service passes its own settings.
 
-    def __str__(self) -> str:
-        return f"{self.path}: {self.message}" if self.path else self.message
-
-
-class SceneError(ValueError):
-    """A scene document that breaks the contract; ``errors`` names each field."""
-
-    def __init__(self, errors: list[FieldError]):
-        self.errors = errors
-        super().__init__("; ".join(str(e) for e in errors))
-
-
-class _PathError(ValueError):
-    """Raised inside a model validator to name sub-fields relative to the model.
-
-    ``_PathError(path, message)`` names one field; ``_PathError([(path, message), ...])``
-    several, so that every bad field is reported at once.
+    Meshes that share a shape key (instances) count their faces and vertices
+    once: they share one copy of the shape.
     """
 
-    def __init__(self, path: str | list[tuple[str, str]], message: str = ""):
-        self.items = [(path, message)] if isinstance(path, str) else list(path)
-        super().__init__("; ".join(f"{p}: {m}" for p, m in self.items))
-
-
-@dataclass(frozen=True)
-class SceneLimits:
-    """Sizes a scene may reach; the service passes its own settings."""
-
     max_pixel_samples: int = 1 << 27  # width × height × samples_per_pixel (4K at 16 spp)
-    max_primitives: int = 100_000  # spheres + planes + triangles + mesh faces
+    max_primitives: int = 20_000_000  # spheres + planes + triangles + each shape's faces
+    max_vertices: int = 20_000_000  # each shape's vertices
+    max_image_side: int = 16384  # camera.width and camera.height each
     max_lights: int = 64
     max_materials: int = 1024
-
-
-_TAGS = {"sphere", "plane", "triangle", "mesh", "point", "directional"}
-
-
-def _format_loc(loc: tuple) -> str:
-    out = ""
-    prev_int = False
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-            prev_int = True
-            continue
-        # Drop the discriminator segment pydantic inserts after a list index.
-        if prev_int and part in _TAGS:
-            prev_int = False
-            continue
-        prev_int = False
-        if part.startswith("function-") or part.endswith("]"):
-            continue
-        out += f".{part}" if out else part
-    return out
-
-
-_TYPE_MESSAGES = {
-    "int_type": "must be an integer, written without a decimal point or exponent",
-    "float_type": "must be a number",
-    "bool_type": "must be true or false",
-    "string_type": "must be a string",
-    "list_type": "must be a list",
-    "tuple_type": "must be a list",
-    "dict_type": "must be an object",
-    "model_type": "must be an object",
-    "model_attributes_type": "must be an object",
-    "finite_number": "must be a finite number (NaN, Infinity and overflows such as 1e999 are refused)",
-}
-
-
-def _shown(v: Any) -> str:
-    """A short JSON rendering of a bad input for an error message."""
-    try:
-        text = json.dumps(v, allow_nan=True, default=str)
-    except (TypeError, ValueError):
-        text = repr(v)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
-_UNION_TAGS = {
-    "objects": "'sphere', 'plane', 'triangle' or 'mesh'",
-    "lights": "'point' or 'directional'",
-}
-
-
-def _message(err: dict) -> str:
-    kind, ctx = err["type"], err.get("ctx") or {}
-    if kind in _TYPE_MESSAGES:
-        return f"{_TYPE_MESSAGES[kind]}, got {_shown(err.get('input'))}"
-    if kind == "missing":
-        return "is required"
-    if kind == "extra_forbidden":
-        return "is not a field of the scene document (unknown fields are refused)"
-    if kind == "greater_than":
-        return f"must be > {ctx['gt']:g}"
-    if kind == "greater_than_equal":
-        return f"must be ≥ {ctx['ge']:g}"
-    if kind == "less_than":
-        return f"must be < {ctx['lt']:g}"
-    if kind == "less_than_equal":
-        return f"must be ≤ {ctx['le']:g}"
-    if kind == "literal_error":
-        return f"must be {ctx.get('expected')}"
-    if kind in ("union_tag_invalid", "union_tag_not_found"):
-        tags = _UNION_TAGS.get(err["loc"][0] if err["loc"] else "", "")
-        got = f", got {ctx['tag']!r}" if kind == "union_tag_invalid" and "tag" in ctx else ""
-        return f"needs a 'type' field: one of {tags}{got}"
-    if kind == "string_pattern_mismatch":
-        return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
-    if kind in ("string_too_short", "string_too_long"):
-        return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
-    if kind == "too_short":
-        return f"must have at least {ctx.get('min_length')} items"
-    if kind == "too_long":
-        return f"must have at most {ctx.get('max_length')} items"
-    if kind == "value_error":
-        return str(ctx.get("error", err["msg"]))
-    return err["msg"]
-
-
-def _errors_of(exc: ValidationError) -> list[FieldError]:
-    errors = []
-    for err in exc.errors():
-        path = _format_loc(err["loc"])
-        error = (err.get("ctx") or {}).get("error")
-        if isinstance(error, _PathError):
-            for rel, message in error.items:
-                errors.append(FieldError(f"{path}.{rel}" if path else rel, message))
-        else:
-            errors.append(FieldError(path, _message(err)))
-    return errors
 
 
 def _refuse_constant(name: str):
@@ -509,13 +607,44 @@ def parse_scene(data: bytes | str | dict | Any, limits: SceneLimits | None = Non
     try:
         scene = _SCENE.validate_python(data)
     except ValidationError as exc:
-        raise SceneError(_errors_of(exc)) from None
+        raise SceneError(errors_of(exc)) from None
     check_limits(scene, limits or SceneLimits())
     return scene
 
 
 def check_limits(scene: Scene, limits: SceneLimits) -> None:
     """Refuse a valid scene that exceeds ``limits``, naming the field and the limit."""
+    errors = [*_image_errors(scene, limits)]
+    if scene.primitive_count > limits.max_primitives:
+        errors.append(
+            FieldError(
+                "objects",
+                f"{scene.primitive_count} primitives (mesh faces counted, each shape once) exceed "
+                f"the limit of {limits.max_primitives} (max_primitives)",
+            )
+        )
+    if scene.vertex_count > limits.max_vertices:
+        errors.append(
+            FieldError(
+                "objects",
+                f"{scene.vertex_count} mesh vertices (each shape once) exceed the limit of "
+                f"{limits.max_vertices} (max_vertices)",
+            )
+        )
+    counted = (
+        ("lights", scene.lights, limits.max_lights),
+        ("materials", scene.materials, limits.max_materials),
+    )
+    for name, items, limit in counted:
+        if len(items) > limit:
+            errors.append(
+                FieldError(name, f"{len(items)} {name} exceed the limit of {limit} (max_{name})")
+            )
+    if errors:
+        raise SceneError(errors)
+
+
+def _image_errors(scene: Scene, limits: SceneLimits) -> list[FieldError]:
     errors = []
     if scene.pixel_samples > limits.max_pixel_samples:
         errors.append(
@@ -526,31 +655,17 @@ def check_limits(scene: Scene, limits: SceneLimits) -> None:
                 "resolution or the samples",
             )
         )
-    if scene.primitive_count > limits.max_primitives:
-        errors.append(
-            FieldError(
-                "objects",
-                f"{scene.primitive_count} primitives (mesh faces counted) exceed the limit "
-                f"of {limits.max_primitives} (max_primitives)",
+    for side in ("width", "height"):
+        value = getattr(scene.camera, side)
+        if value > limits.max_image_side:
+            errors.append(
+                FieldError(
+                    f"camera.{side}",
+                    f"{value} exceeds the limit of {limits.max_image_side} pixels a side "
+                    "(max_image_side): render at most that, or in parts",
+                )
             )
-        )
-    if len(scene.lights) > limits.max_lights:
-        errors.append(
-            FieldError(
-                "lights",
-                f"{len(scene.lights)} lights exceed the limit of {limits.max_lights} (max_lights)",
-            )
-        )
-    if len(scene.materials) > limits.max_materials:
-        errors.append(
-            FieldError(
-                "materials",
-                f"{len(scene.materials)} materials exceed the limit of {limits.max_materials} "
-                "(max_materials)",
-            )
-        )
-    if errors:
-        raise SceneError(errors)
+    return errors
 
 
 def scene_json_schema() -> dict:

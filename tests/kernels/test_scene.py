@@ -649,7 +649,9 @@ def test_all_limits_are_reported_at_once():
 def test_default_limits():
     limits = SceneLimits()
     assert limits.max_pixel_samples == 1 << 27
-    assert limits.max_primitives == 100_000
+    assert limits.max_primitives == 20_000_000
+    assert limits.max_vertices == 20_000_000
+    assert limits.max_image_side == 16384
     assert limits.max_lights == 64
     assert limits.max_materials == 1024
     # 4K UHD at 16 samples per pixel fits the default
