@@ -1,0 +1,75 @@
+"""Scalar and vector types of the scene document and the models' common base."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
+from pydantic_core import PydanticCustomError
+
+from kernels.scene_arrays import PARALLEL_EPS
+
+# ---------------------------------------------------------------------------
+# Scalar and vector types
+
+Real = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+"""A finite JSON number (ints accepted, strings and booleans refused)."""
+
+Int = Annotated[int, Strict()]
+"""A JSON integer: ``1.0``, ``1.5``, ``"2"`` and ``true`` are all refused."""
+
+
+def triple(what: str):
+    """Refuse anything but a list of exactly 3 items with one error at the list itself."""
+
+    def check(v: Any) -> Any:
+        # Any sized sequence (a list from JSON; a tuple or numpy array from Python code).
+        sized = hasattr(v, "__len__") and not isinstance(v, (str, bytes, dict))
+        if not sized or len(v) != 3:
+            got = f"{len(v)} items" if sized else json_type(v)
+            raise PydanticCustomError("triple", f"must be a list of 3 {what}, got {got}")
+        return v
+
+    return BeforeValidator(check)
+
+
+def json_type(v: Any) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, (int, float)):
+        return "a number"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, dict):
+        return "an object"
+    return type(v).__name__
+
+
+Vec3 = Annotated[tuple[Real, Real, Real], triple("numbers")]
+_Channel = Annotated[Real, Field(ge=0)]
+RGB = Annotated[tuple[_Channel, _Channel, _Channel], triple("numbers (r, g, b)")]
+Name = Annotated[str, Strict(), Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+
+
+def norm(v: tuple[float, float, float]) -> float:
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+def sub(a, b) -> tuple[float, float, float]:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def cross(a, b) -> tuple[float, float, float]:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+# Relative tolerance below which two directions count as parallel and a
+# triangle as degenerate (|a x b| <= _PARALLEL_EPS * |a| |b|).
+_PARALLEL_EPS = PARALLEL_EPS
+
+
+class Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
