@@ -29,6 +29,14 @@ Choices where the spec is silent (documented here once):
   directional light any hit with t > 0 counts.
 * A point light exactly at the hit point (|light - P| == 0) adds nothing
   (its L is undefined); no NaN is produced.
+* Revision 2: a transformed triangle or mesh is its transformed vertices
+  (``world_vertices()``, ``triangle_array()``); a transformed sphere is
+  intersected in object space (the ray mapped by the inverse affine map,
+  the same t), its normal (M⁻¹)ᵀ n.  A mesh with ``normals`` shades with the
+  interpolated normal of scene.md (barycentrics recomputed by the same
+  Möller–Trumbore formula as the hit); a zero interpolated normal falls back
+  to the geometric one.  File and asset meshes must be resolved first
+  (``kernels.meshio.resolve_meshes``).
 * The reflected direction ``d - 2 (d·N) N`` is used as given (not
   renormalised; in float64 it is unit to rounding).  Reflection stops when
   depth reaches ``max_depth`` or the surface's k_r is 0.
@@ -48,7 +56,7 @@ CHUNK_RAYS = 262144
 SHADOW_EPSILON = 1e-4
 """A point-light shadow hit counts only if t < (1 - SHADOW_EPSILON) · distance."""
 
-_SPHERE, _PLANE, _TRIANGLE = 0, 1, 2
+_SPHERE, _PLANE, _TRIANGLE, _ELLIPSOID = 0, 1, 2, 3
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -67,16 +75,18 @@ class _Primitives:
         self.items: list[tuple[int, tuple[np.ndarray, ...], str]] = []
         for obj in scene.objects:
             if isinstance(obj, Sphere):
-                geom = (np.array(obj.center, np.float64), np.float64(obj.radius))
-                self.items.append((_SPHERE, geom, obj.material))
+                kind, geom = _sphere(obj)
+                self.items.append((kind, geom, obj.material))
             elif isinstance(obj, Plane):
                 geom = (np.array(obj.point, np.float64), np.array(obj.normal, np.float64))
                 self.items.append((_PLANE, geom, obj.material))
             elif isinstance(obj, Triangle):
-                self.items.append((_TRIANGLE, _tri(obj.vertices), obj.material))
+                self.items.append((_TRIANGLE, _tri(obj.world_vertices()), obj.material))
             elif isinstance(obj, Mesh):
-                for vs in obj.triangles():
-                    self.items.append((_TRIANGLE, _tri(vs), obj.material))
+                tris, normals = obj.triangle_array(), obj.normal_array()
+                for k in range(len(tris)):
+                    corner = None if normals is None else normals[k]
+                    self.items.append((_TRIANGLE, _tri(tris[k], corner), obj.material))
             else:  # pragma: no cover - the scene model admits no other type
                 raise TypeError(f"unknown object {obj!r}")
         mats = [scene.material(name) for _, _, name in self.items]
@@ -102,6 +112,8 @@ class _Primitives:
             own = leaving == index
             if kind == _SPHERE:
                 t = _sphere_t(o, d, own, *geom)
+            elif kind == _ELLIPSOID:
+                t = _ellipsoid_t(o, d, own, *geom)
             elif kind == _PLANE:
                 t = _plane_t(o, d, *geom)
                 t[own] = np.inf
@@ -113,25 +125,86 @@ class _Primitives:
             best_i[closer] = index
         return best_t, best_i
 
-    def normals(self, p: np.ndarray, index: np.ndarray) -> np.ndarray:
-        """Unit geometric normal of primitive ``index[i]`` at ``p[i]``."""
-        n = np.empty_like(p)
+    def normals(self, o, d, p, index) -> tuple[np.ndarray, np.ndarray]:
+        """(Ng, Ns) at hit points p of rays (o, d) on primitives ``index``.
+
+        Ng is the unit geometric normal turned to face the ray (Ng · d <= 0);
+        Ns the shading normal: Ng, or on a mesh with vertex normals the
+        interpolated one (scene.md, Revision 2), turned to Ng's side.
+        """
+        ng = np.empty_like(p)
+        ns = None
         for prim in np.unique(index):
             sel = index == prim
             kind, geom, _ = self.items[prim]
             if kind == _SPHERE:
-                n[sel] = _normalize(p[sel] - geom[0])
+                ng[sel] = _normalize(p[sel] - geom[0])
+            elif kind == _ELLIPSOID:
+                center, _, minv, shift = geom
+                local = (p[sel] - shift) @ minv.T - center  # the object-space normal
+                ng[sel] = _normalize(local @ minv)  # (M⁻¹)ᵀ n, as a row vector
             elif kind == _PLANE:
-                n[sel] = geom[1] / np.linalg.norm(geom[1])
+                ng[sel] = geom[1] / np.linalg.norm(geom[1])
             else:
-                n[sel] = geom[3] / np.linalg.norm(geom[3])
-        return n
+                ng[sel] = geom[3] / np.linalg.norm(geom[3])
+            if kind == _TRIANGLE and geom[4] is not None:
+                if ns is None:
+                    ns = np.full_like(p, np.nan)
+                ns[sel] = _interpolated(o[sel], d[sel], geom)
+        ng = np.where((_dot(ng, d) > 0)[:, None], -ng, ng)
+        if ns is None:
+            return ng, ng
+        smooth = ~np.isnan(ns[:, 0])
+        ns = np.where(smooth[:, None], ns, ng)
+        ns = np.where((_dot(ns, ng) < 0)[:, None], -ns, ns)
+        return ng, ns
 
 
-def _tri(vs) -> tuple[np.ndarray, ...]:
+def _interpolated(o, d, geom) -> np.ndarray:
+    """normalize(b0 n_a + b1 n_b + b2 n_c) at the Möller–Trumbore (u, v) of each ray; Ng where 0.
+
+    The rays are those that hit this triangle, so u, v are recomputed exactly
+    as the intersection computed them.
+    """
+    v0, e1, e2, n, corner = geom
+    pvec = np.cross(d, e2)
+    inv = 1.0 / (pvec @ e1)
+    s = o - v0
+    u = _dot(s, pvec) * inv
+    v = _dot(d, np.cross(s, e1)) * inv
+    mix = (1 - u - v)[:, None] * corner[0] + u[:, None] * corner[1] + v[:, None] * corner[2]
+    length = np.linalg.norm(mix, axis=-1, keepdims=True)
+    flat = length[:, 0] == 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = mix / length
+    out[flat] = n / np.linalg.norm(n)  # zero interpolated normal: the geometric one
+    return out
+
+
+def _sphere(obj: Sphere):
+    center, radius = np.array(obj.center, np.float64), np.float64(obj.radius)
+    if obj.transform is None:
+        return _SPHERE, (center, radius)
+    a = np.array(obj.transform, np.float64)
+    # The ellipsoid is {M x + t : |x - c| = r}: a ray is mapped back by the inverse.
+    return _ELLIPSOID, (center, radius, np.linalg.inv(a[:, :3]), a[:, 3])
+
+
+def _ellipsoid_t(o, d, own, center, radius, minv, shift):
+    """The sphere test on the ray mapped to object space: t is the same parameter there.
+
+    The object-space direction is not unit; _sphere_t uses a = d·d.  Its
+    "leaves on the outside" test f'·d' >= 0 has the sign of d · (M⁻¹)ᵀ f', the
+    world outward normal, so self-exclusion is unchanged.
+    """
+    return _sphere_t((o - shift) @ minv.T, d @ minv.T, own, center, radius)
+
+
+def _tri(vs, corner_normals=None) -> tuple:
+    """(v0, e1, e2, geometric normal, unit corner normals (3, 3) or None)."""
     v0, v1, v2 = (np.array(v, np.float64) for v in vs)
     e1, e2 = v1 - v0, v2 - v0
-    return v0, e1, e2, np.cross(e1, e2)
+    return v0, e1, e2, np.cross(e1, e2), corner_normals
 
 
 def _sphere_t(o, d, own, center, radius):
@@ -166,7 +239,7 @@ def _plane_t(o, d, point, normal):
     return np.where((denom != 0) & (t > 0), t, np.inf)
 
 
-def _triangle_t(o, d, v0, e1, e2, _n):
+def _triangle_t(o, d, v0, e1, e2, _n, _corner):
     """Möller–Trumbore, two-sided, closed edges."""
     pvec = np.cross(d, e2)
     det = pvec @ e1
@@ -278,8 +351,7 @@ class _Tracer:
             if len(alive) == 0:
                 break
             p = o + t[:, None] * d
-            n = self.prims.normals(p, index)
-            n = np.where((_dot(n, d) > 0)[:, None], -n, n)  # face the incoming ray
+            _, n = self.prims.normals(o, d, p, index)  # shading and mirror use Ns
             color[alive] += weight[:, None] * self.local(p, n, d, index)
             kr = self.prims.kr[index]
             go = kr > 0
