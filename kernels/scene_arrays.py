@@ -166,13 +166,19 @@ def degenerate_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def check_transform(rows: tuple) -> tuple:
     """Refuse a 3 × 4 affine map whose 3 × 3 part is singular (see SINGULAR_EPS)."""
     m = np.array(rows, np.float64)[:, :3]
-    scale = float(np.prod(np.linalg.norm(m, axis=1)))
-    det = float(np.linalg.det(m))
-    if not scale > 0.0 or not abs(det) > SINGULAR_EPS * scale:
+    peak = np.abs(m).max(axis=1, keepdims=True)
+    ratio = 0.0
+    if np.all(peak > 0):
+        # Rows scaled to unit length first (via their largest entry, so that no
+        # square overflows): the ratio is then the determinant of the unit rows.
+        unit = m / peak
+        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+        ratio = abs(float(np.linalg.det(unit)))
+    if not ratio > SINGULAR_EPS:
         raise ValueError(
-            "must be invertible: its 3 × 3 part has determinant "
-            f"{det:.3g}, too close to 0 (|det| must exceed {SINGULAR_EPS:g} × the product "
-            "of its rows' lengths); a scale of 0 flattens the object"
+            "must be invertible: |det M| / (product of its rows' lengths) is "
+            f"{ratio:.3g}, must exceed {SINGULAR_EPS:g} (a zero scale, or rows in one plane, "
+            "flattens the object)"
         )
     return rows
 

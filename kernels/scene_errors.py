@@ -134,6 +134,13 @@ def message_of(err: dict) -> str:
         tags = _UNION_TAGS.get(err["loc"][0] if err["loc"] else "", "")
         got = f", got {ctx['tag']!r}" if kind == "union_tag_invalid" and "tag" in ctx else ""
         return f"needs a 'type' field: one of {tags}{got}"
+    if kind in ("string_pattern_mismatch", "string_too_long") and err["loc"][-1:] == ("asset",):
+        return "must be 'sha256:' and 64 lowercase hex digits, the id POST /v1/assets returns"
+    if kind in ("string_pattern_mismatch", "string_too_long") and err["loc"][-1:] == ("file",):
+        return (
+            "must be a relative path (at most 255 characters) of letters, digits, _ . - and /: "
+            "no leading /, no .. and no part starting with a dot"
+        )
     if kind == "string_pattern_mismatch":
         return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
     if kind in ("string_too_short", "string_too_long"):

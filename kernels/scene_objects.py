@@ -94,7 +94,11 @@ def _degenerate(v0, v1, v2) -> bool:
 
 def _finite_image(transform, points: np.ndarray) -> None:
     """Refuse a transform that sends a vertex to a non-finite coordinate (overflow)."""
-    if transform is not None and not np.isfinite(apply_transform(transform, points)).all():
+    if transform is None:
+        return
+    with np.errstate(over="ignore", invalid="ignore"):
+        image = apply_transform(transform, points)
+    if not np.isfinite(image).all():
         raise PathError("transform", "maps a vertex to a coordinate beyond the float64 range")
 
 
