@@ -126,7 +126,7 @@ def read_mesh(
         raise MeshFileError(fmt, "the file is empty")
     reader = {"ply": _read_ply, "obj": _read_obj, "gltf": _read_gltf, "glb": _read_gltf}[fmt]
     try:
-        vertices, faces, normals = reader(data, fmt, limits)
+        return _checked(fmt, *reader(data, fmt, limits), limits)
     except MeshFileError:
         raise
     except (MemoryError, RecursionError) as exc:
@@ -135,7 +135,6 @@ def read_mesh(
         ) from None
     except Exception as exc:  # the libraries raise anything on corrupt input
         raise MeshFileError(fmt, f"corrupt or unsupported file: {_reason(exc)}") from None
-    return _checked(fmt, vertices, faces, normals, limits)
 
 
 def _reason(exc: Exception) -> str:
