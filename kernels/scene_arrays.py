@@ -58,13 +58,29 @@ def _strict_rows(kind: str) -> TypeAdapter:
     return TypeAdapter(list[tuple[item, item, item]])
 
 
-def _has_bool(rows: Any) -> bool:
-    """True when a list of rows holds a boolean (np.array would read it as 0 or 1).
+def _fast_rows(v: Any, kind: str) -> np.ndarray | None:
+    """A JSON list of 3-number rows as an (n, 3) array, or None when it is anything else.
 
-    ``map(type, …)`` and ``set`` run in C: no Python bytecode per number.
+    Every pass runs in C (``map``, ``set``, ``np.fromiter``): no Python
+    bytecode per number.  The type check refuses booleans (which numpy would
+    read as 0 and 1), strings and nested lists; a float among the faces'
+    integers sends the list to the slow path, which names it.
     """
-    types = set(map(type, chain.from_iterable(rows)))
-    return bool in types or np.bool_ in types
+    if type(v) is not list or not v:
+        return None
+    if not set(map(type, v)) <= {list, tuple} or set(map(len, v)) != {3}:
+        return None
+    allowed = {float, int} if kind == "real" else {int}
+    if not set(map(type, chain.from_iterable(v))) <= allowed:
+        return None
+    dtype = np.float64 if kind == "real" else np.int64
+    try:
+        a = np.fromiter(chain.from_iterable(v), dtype, 3 * len(v)).reshape(-1, 3)
+    except OverflowError:  # an int beyond int64 or float64
+        return None
+    if kind == "real" and not np.isfinite(a).all():
+        return None
+    return a
 
 
 def _slow_errors(v: Any, kind: str, what: str) -> PathError | None:
@@ -95,24 +111,11 @@ def _rows(v: Any, kind: str, what: str) -> np.ndarray:
             if kind == "int" or np.isfinite(a).all():
                 return a
         v = v.tolist()
-    a = None
-    if isinstance(v, (list, tuple)):
-        if len(v) == 0:
-            return np.zeros((0, 3), dtype)
-        try:
-            a = np.array(v)
-        except (ValueError, TypeError, OverflowError):  # ragged rows, odd objects
-            a = None
-    fast = (
-        a is not None
-        and a.ndim == 2
-        and a.shape[1] == 3
-        and a.dtype.kind in kinds
-        and not _has_bool(v)
-        and (kind == "int" or np.isfinite(a).all())
-    )
-    if fast:
-        return a.astype(dtype, copy=False)
+    if isinstance(v, (list, tuple)) and len(v) == 0:
+        return np.zeros((0, 3), dtype)
+    a = _fast_rows(v, kind)
+    if a is not None:
+        return a
     error = _slow_errors(v, kind, what)
     if error is not None:
         raise error
@@ -121,7 +124,10 @@ def _rows(v: Any, kind: str, what: str) -> np.ndarray:
     if kind == "int":
         big = 1 << 62
         return np.array([[max(-big, min(big, x)) for x in row] for row in v], np.int64)
-    return np.array(v, np.float64)
+    try:
+        return np.array(v, np.float64)
+    except OverflowError:
+        raise PathError("", "holds a number beyond the float64 range (about 1.8e308)") from None
 
 
 def vector_array(v: Any) -> np.ndarray:
@@ -154,8 +160,13 @@ def degenerate_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v0 = vertices[faces[:, 0]]
     e1 = vertices[faces[:, 1]] - v0
     e2 = vertices[faces[:, 2]] - v0
-    n1, n2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
-    area = np.linalg.norm(np.cross(e1, e2), axis=1)
+    # The cross product by columns: np.cross on (m, 3) rows is several times slower.
+    x1, y1, z1 = e1.T
+    x2, y2, z2 = e2.T
+    cross = np.stack([y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2], axis=1)
+    n1 = np.sqrt(np.einsum("ij,ij->i", e1, e1))
+    n2 = np.sqrt(np.einsum("ij,ij->i", e2, e2))
+    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
     return (area <= PARALLEL_EPS * n1 * n2) | (n1 == 0.0)
 
 

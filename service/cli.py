@@ -48,6 +48,7 @@ def read_scene_file(path: str) -> bytes:
 def cmd_render(args: argparse.Namespace) -> int:
     """Render a scene file locally and write the image."""
     from kernels.image import write_image
+    from kernels.meshio import resolve_meshes
     from kernels.render import Renderer, RenderError
     from kernels.scene import SceneError, parse_scene
 
@@ -71,6 +72,11 @@ def cmd_render(args: argparse.Namespace) -> int:
         except SceneError as exc:
             return _fail(EXIT_USAGE, "; ".join(str(e) for e in exc.errors))
 
+    try:  # file meshes resolve against the scene file's folder
+        scene = resolve_meshes(scene, base_dir=Path(args.scene).resolve().parent)
+    except SceneError as exc:
+        lines = "\n".join(f"  {e}" for e in exc.errors)
+        return _fail(EXIT_USAGE, f"{args.scene}: a mesh cannot be read:\n{lines}")
     try:
         result = Renderer(args.device).render(scene, robust=not args.naive)
     except RenderError as exc:
