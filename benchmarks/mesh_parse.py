@@ -47,7 +47,9 @@ def json_cases(ico) -> None:
     big = SceneLimits(max_primitives=50_000_000)
     body = _doc(ico.vertices.tolist(), ico.faces.tolist())
     print(f"| icosphere JSON: {len(ico.faces)} triangles, {len(body) / 2**20:.1f} MiB | |")
-    scene = _timed("parse_scene (decode + validate)", lambda: parse_scene(body, big))
+    doc = _timed("json.loads alone (the floor)", lambda: json.loads(body))
+    _timed("parse_scene of the decoded dict (validate)", lambda: parse_scene(doc, big))
+    scene = _timed("parse_scene of the bytes (decode + validate)", lambda: parse_scene(body, big))
     _timed("triangles for the renderer", lambda: _triangles(scene.objects[0]))
     n = 1_500_000
     vertices = np.zeros((n, 3))
@@ -63,6 +65,15 @@ def json_cases(ico) -> None:
             return str(exc)
 
     print("|", _timed("parse_scene, default limits", one_face)[:90], "| |")
+    tight = SceneLimits(max_vertices=1_000_000)
+    _timed("parse_scene, max_vertices 1 M", lambda: _refused(body, tight))
+
+
+def _refused(body, limits):
+    try:
+        parse_scene(body, limits)
+    except SceneError as exc:
+        print("|", str(exc)[:100], "| |")
 
 
 def file_cases(ico) -> None:

@@ -10,7 +10,9 @@ import base64
 import hashlib
 import json
 import math
+import resource
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +23,11 @@ from kernels.reference import render_reference
 from kernels.scene import SceneError, SceneLimits, parse_scene
 
 ICO = trimesh.creation.icosphere(subdivisions=2)  # 162 vertices, 320 faces
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def peak_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def ply(encoding="binary", normals=True, mesh=ICO) -> bytes:
@@ -246,6 +253,7 @@ def test_fuzz_truncated_and_mutated(name):
     fmt = name.split("-")[0]
     rng = np.random.default_rng(20261215)
     outcomes = []
+    before = peak_mib()
     # truncations at 40 offsets spread over the file, the header included
     for cut in np.unique(np.linspace(0, len(data) - 1, 40).astype(int)):
         outcomes.append(_fuzz_one(data[:cut], fmt))
@@ -256,10 +264,12 @@ def test_fuzz_truncated_and_mutated(name):
             buf[pos] = int(rng.integers(0, 256))
         outcomes.append(_fuzz_one(bytes(buf), fmt))
     assert "error" in outcomes
+    assert peak_mib() - before < 200, "a damaged file of 60 KiB must not allocate much"
 
 
 def test_fuzz_header_numbers():
-    """Counts and lengths in headers replaced by extreme values."""
+    """Counts and lengths in headers replaced by extreme values: no big allocation."""
+    before = peak_mib()
     data = ply("binary")
     for count in (b"0", b"1", b"4294967295", b"18446744073709551616", b"-1"):
         _fuzz_one(data.replace(b"element vertex 162", b"element vertex " + count), "ply")
@@ -269,6 +279,7 @@ def test_fuzz_header_numbers():
             buf = bytearray(g)
             buf[offset : offset + 4] = value.to_bytes(4, "little")
             _fuzz_one(bytes(buf), "glb")
+    assert peak_mib() - before < 200
 
 
 # -- the scene resolver -------------------------------------------------------------------
@@ -340,3 +351,13 @@ def test_resolver_errors_name_the_field(tmp_path):
     assert "unknown asset" in errors["objects[3].asset"]
     with pytest.raises(SceneError, match="brass render"):
         resolve_meshes(parse_scene(mesh_scene(objects[:1])))
+
+
+def test_example_meshes_are_small_and_resolve():
+    sizes = {p.name: p.stat().st_size for p in (EXAMPLES / "meshes").iterdir()}
+    assert set(sizes) == {"icosphere.ply", "prism.obj", "knot.glb"}
+    assert max(sizes.values()) < 200 * 1024
+    scene = resolve_meshes(parse_scene((EXAMPLES / "meshes.json").read_bytes()), base_dir=EXAMPLES)
+    counts = [len(o.arrays.faces) for o in scene.objects if getattr(o, "file", None)]
+    assert counts == [1280, 20, 1536]  # the prism: 6 quads and 2 hexagons, fan-triangulated
+    assert all(o.arrays.normals is not None for o in scene.objects if getattr(o, "file", None))
