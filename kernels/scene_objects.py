@@ -12,8 +12,10 @@ from pydantic import (
     PlainSerializer,
     PlainValidator,
     PrivateAttr,
+    SerializerFunctionWrapHandler,
     Strict,
     field_validator,
+    model_serializer,
     model_validator,
 )
 from pydantic.json_schema import WithJsonSchema
@@ -63,7 +65,19 @@ Transform = Annotated[
 """An affine map [[a, b, c, tx], [d, e, f, ty], [g, h, i, tz]]: p → M·p + t, M invertible."""
 
 
-class Sphere(Model):
+class _Optional(Model):
+    """An object whose Revision 2 fields are left out of a dump when unset.
+
+    A scene without them then dumps exactly as before Revision 2, and every
+    dump is valid against the JSON schema (which has no nulls).
+    """
+
+    @model_serializer(mode="wrap")
+    def _drop_unset(self, handler: SerializerFunctionWrapHandler) -> dict:
+        return {k: v for k, v in handler(self).items() if v is not None}
+
+
+class Sphere(_Optional):
     """A sphere; under ``transform`` its image, an ellipsoid when the scale is not uniform."""
 
     type: Literal["sphere"]
@@ -102,7 +116,7 @@ def _finite_image(transform, points: np.ndarray) -> None:
         raise PathError("transform", "maps a vertex to a coordinate beyond the float64 range")
 
 
-class Triangle(Model):
+class Triangle(_Optional):
     type: Literal["triangle"]
     vertices: Annotated[tuple[Vec3, Vec3, Vec3], triple("vertices")]
     material: Name
@@ -169,7 +183,7 @@ MeshPath = Annotated[
 ]
 
 
-class Mesh(Model):
+class Mesh(_Optional):
     """An indexed triangle mesh, inline or from a file.  Zero-area faces are dropped.
 
     Exactly one source: ``vertices`` + ``faces`` (+ optional ``normals``), ``asset``

@@ -940,6 +940,9 @@ def test_model_dump_round_trips_revision2_fields():
     again = parse_scene(dumped)
     assert again.objects[3].shape_key == scene.objects[3].shape_key
     assert again.objects[0].transform == scene.objects[0].transform
+    # a scene without Revision 2 fields dumps exactly as before: no new keys, no nulls
+    plain = parse_scene(BASE).model_dump(mode="json")
+    assert [set(o) for o in plain["objects"]] == [set(o) for o in BASE["objects"]]
 
 
 def test_limits_count_shapes_once_and_name_the_field():
