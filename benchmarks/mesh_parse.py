@@ -47,10 +47,14 @@ def json_cases(ico) -> None:
     big = SceneLimits(max_primitives=50_000_000)
     body = _doc(ico.vertices.tolist(), ico.faces.tolist())
     print(f"| icosphere JSON: {len(ico.faces)} triangles, {len(body) / 2**20:.1f} MiB | |")
-    doc = _timed("json.loads alone (the floor)", lambda: json.loads(body))
-    _timed("parse_scene of the decoded dict (validate)", lambda: parse_scene(doc, big))
+    # The bytes first, while little else is alive (the collector's passes grow
+    # with the live objects, so a decoded copy in memory would slow it down).
     scene = _timed("parse_scene of the bytes (decode + validate)", lambda: parse_scene(body, big))
     _timed("triangles for the renderer", lambda: _triangles(scene.objects[0]))
+    del scene
+    doc = _timed("json.loads alone", lambda: json.loads(body))
+    _timed("parse_scene of the decoded dict (validate)", lambda: parse_scene(doc, big))
+    del doc
     n = 1_500_000
     vertices = np.zeros((n, 3))
     vertices[:3] = np.eye(3)

@@ -11,6 +11,7 @@ object); it raises :class:`SceneError` with the list of field errors.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 from dataclasses import dataclass
@@ -248,10 +249,18 @@ def _refuse_constant(name: str):
 
 
 def _decode(data: bytes | str) -> Any:
+    # Decoding a big mesh creates millions of lists, each of which triggers the
+    # cyclic garbage collector's passes over everything alive; JSON makes no
+    # cycles, so pausing it is safe and halves the decode of a 72 MiB mesh.
+    paused = gc.isenabled()
+    gc.disable()
     try:
         return json.loads(data, parse_constant=_refuse_constant)
     except ValueError as exc:  # json.JSONDecodeError is a ValueError
         raise SceneError([FieldError("", f"the body is not valid JSON: {exc}")]) from None
+    finally:
+        if paused:
+            gc.enable()
 
 
 _SCENE = TypeAdapter(Scene)

@@ -53,7 +53,9 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     ico = trimesh.creation.icosphere(subdivisions=3)
     files = {
-        "icosphere.ply": trimesh.exchange.ply.export_ply(ico, encoding="binary", vertex_normal=True),
+        "icosphere.ply": trimesh.exchange.ply.export_ply(
+            ico, encoding="binary", vertex_normal=True
+        ),
         "prism.obj": prism_obj().encode(),
         "knot.glb": knot_glb(),
     }
