@@ -51,10 +51,10 @@ def json_cases(ico) -> None:
     # with the live objects, so a decoded copy in memory would slow it down).
     scene = _timed("parse_scene of the bytes (decode + validate)", lambda: parse_scene(body, big))
     _timed("triangles for the renderer", lambda: _triangles(scene.objects[0]))
-    del scene
+    scene = None
     doc = _timed("json.loads alone", lambda: json.loads(body))
     _timed("parse_scene of the decoded dict (validate)", lambda: parse_scene(doc, big))
-    del doc
+    doc = None
     n = 1_500_000
     vertices = np.zeros((n, 3))
     vertices[:3] = np.eye(3)
