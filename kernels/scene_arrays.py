@@ -157,16 +157,23 @@ def degenerate_mask(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """True for each face whose vertices are collinear or repeated (the relative test above)."""
     if len(faces) == 0:
         return np.zeros(0, bool)
-    v0 = vertices[faces[:, 0]]
-    e1 = vertices[faces[:, 1]] - v0
-    e2 = vertices[faces[:, 2]] - v0
-    # The cross product by columns: np.cross on (m, 3) rows is several times slower.
-    x1, y1, z1 = e1.T
-    x2, y2, z2 = e2.T
-    cross = np.stack([y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2], axis=1)
-    n1 = np.sqrt(np.einsum("ij,ij->i", e1, e1))
-    n2 = np.sqrt(np.einsum("ij,ij->i", e2, e2))
-    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
+    # Component-major (3, m) arrays: every gather and product below runs on
+    # contiguous memory (row-major (m, 3) columns are strided and much slower).
+    cols = np.ascontiguousarray(vertices.T)
+    index = np.ascontiguousarray(faces.T)
+    v0 = cols[:, index[0]]
+    e1 = cols[:, index[1]] - v0
+    e2 = cols[:, index[2]] - v0
+    cross = np.stack(
+        [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ]
+    )
+    n1 = np.sqrt(np.einsum("ij,ij->j", e1, e1))
+    n2 = np.sqrt(np.einsum("ij,ij->j", e2, e2))
+    area = np.sqrt(np.einsum("ij,ij->j", cross, cross))
     return (area <= PARALLEL_EPS * n1 * n2) | (n1 == 0.0)
 
 
