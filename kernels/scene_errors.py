@@ -106,6 +106,14 @@ def shown(v: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+_STRING_RULES = {
+    "asset": "must be 'sha256:' and 64 lowercase hex digits, the id POST /v1/assets returns",
+    "file": (
+        "must be a relative path (at most 255 characters) of letters, digits, _ . - and /: "
+        "no leading /, no .. and no part starting with a dot"
+    ),
+}
+
 _UNION_TAGS = {
     "objects": "'sphere', 'plane', 'triangle' or 'mesh'",
     "lights": "'point' or 'directional'",
@@ -134,13 +142,9 @@ def message_of(err: dict) -> str:
         tags = _UNION_TAGS.get(err["loc"][0] if err["loc"] else "", "")
         got = f", got {ctx['tag']!r}" if kind == "union_tag_invalid" and "tag" in ctx else ""
         return f"needs a 'type' field: one of {tags}{got}"
-    if kind in ("string_pattern_mismatch", "string_too_long") and err["loc"][-1:] == ("asset",):
-        return "must be 'sha256:' and 64 lowercase hex digits, the id POST /v1/assets returns"
-    if kind in ("string_pattern_mismatch", "string_too_long") and err["loc"][-1:] == ("file",):
-        return (
-            "must be a relative path (at most 255 characters) of letters, digits, _ . - and /: "
-            "no leading /, no .. and no part starting with a dot"
-        )
+    field = err["loc"][-1] if err["loc"] else None
+    if kind in ("string_pattern_mismatch", "string_too_long") and field in _STRING_RULES:
+        return _STRING_RULES[field]
     if kind == "string_pattern_mismatch":
         return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
     if kind in ("string_too_short", "string_too_long"):

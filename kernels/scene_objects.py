@@ -7,7 +7,6 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import (
     AfterValidator,
-    BeforeValidator,
     Field,
     PlainSerializer,
     PlainValidator,
@@ -19,7 +18,6 @@ from pydantic import (
     model_validator,
 )
 from pydantic.json_schema import WithJsonSchema
-from pydantic_core import PydanticCustomError
 
 from kernels.scene_arrays import (
     MeshArrays,
@@ -38,7 +36,7 @@ from kernels.scene_types import (
     Real,
     Vec3,
     cross,
-    json_type,
+    exactly,
     norm,
     sub,
     triple,
@@ -48,15 +46,7 @@ from kernels.scene_types import (
 # Objects
 
 
-def _rows_of_4(v: Any) -> Any:
-    sized = hasattr(v, "__len__") and not isinstance(v, (str, bytes, dict))
-    if not sized or len(v) != 4:
-        got = f"{len(v)} items" if sized else json_type(v)
-        raise PydanticCustomError("quad", f"must be a row of 4 numbers [a, b, c, t], got {got}")
-    return v
-
-
-_Row = Annotated[tuple[Real, Real, Real, Real], BeforeValidator(_rows_of_4)]
+_Row = Annotated[tuple[Real, Real, Real, Real], exactly(4, "a row of 4 numbers [a, b, c, t]")]
 Transform = Annotated[
     tuple[_Row, _Row, _Row],
     triple("rows of 4 numbers (a 3 × 4 row-major affine matrix)"),

@@ -20,18 +20,23 @@ Int = Annotated[int, Strict()]
 """A JSON integer: ``1.0``, ``1.5``, ``"2"`` and ``true`` are all refused."""
 
 
-def triple(what: str):
-    """Refuse anything but a list of exactly 3 items with one error at the list itself."""
+def exactly(n: int, what: str):
+    """Refuse anything but a list of exactly ``n`` items, with one error at the list itself."""
 
     def check(v: Any) -> Any:
         # Any sized sequence (a list from JSON; a tuple or numpy array from Python code).
         sized = hasattr(v, "__len__") and not isinstance(v, (str, bytes, dict))
-        if not sized or len(v) != 3:
+        if not sized or len(v) != n:
             got = f"{len(v)} items" if sized else json_type(v)
-            raise PydanticCustomError("triple", f"must be a list of 3 {what}, got {got}")
+            raise PydanticCustomError("length", f"must be {what}, got {got}")
         return v
 
     return BeforeValidator(check)
+
+
+def triple(what: str):
+    """A list of exactly 3 ``what``."""
+    return exactly(3, f"a list of 3 {what}")
 
 
 def json_type(v: Any) -> str:
