@@ -1,5 +1,6 @@
-"""Mesh files (PLY, Wavefront OBJ, glTF 2.0 / GLB) read into arrays, and the
-resolver that turns a scene's ``file`` / ``asset`` meshes into resolved meshes.
+"""Mesh files (PLY, Wavefront OBJ, glTF 2.0 / GLB) read into arrays.
+
+``kernels.meshresolve`` uses this to read a scene's ``file`` and ``asset`` meshes.
 
 The parsing itself is trimesh's (``trimesh.exchange``: numpy-only, and one
 library for all three formats).  Around it this module does what a renderer
@@ -20,19 +21,16 @@ that reads untrusted files needs:
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
 import re
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from kernels.scene import FieldError, Mesh, Scene, SceneError, SceneLimits, check_limits
-from kernels.scene_arrays import MeshArrays, first_bad_index
+from kernels.scene_arrays import first_bad_index
 
 __all__ = [
     "FORMATS",
@@ -40,7 +38,6 @@ __all__ = [
     "MeshFileError",
     "MeshFileLimits",
     "read_mesh",
-    "resolve_meshes",
     "sniff_format",
 ]
 
@@ -245,6 +242,8 @@ def _read_obj(data: bytes, fmt: str, limits: MeshFileLimits):
         raise MeshFileError("obj", f"{n_f} faces exceed the limit of {limits.max_faces}")
     if n_f == 0:
         raise MeshFileError("obj", "no faces ('f' lines): a mesh needs at least one")
+    if re.search(r"^[ \t]*f[ \t][^\n]*(?<![\w.])-\d", text, re.M):
+        text = _absolute_indices(text)
     # maintain_order=False lets trimesh give a corner whose normal differs from
     # another corner's at the same position its own vertex (per-corner normals).
     kw = load_obj(
@@ -252,6 +251,32 @@ def _read_obj(data: bytes, fmt: str, limits: MeshFileLimits):
     )
     parts = [(g, np.eye(4)) for g in kw.get("geometry", {"": kw}).values()]
     return _concat(parts)
+
+
+def _absolute_indices(text: str) -> str:
+    """OBJ's relative indices (-1: the latest vertex so far) made absolute.
+
+    trimesh counts a negative index from the end of the whole file, which is
+    wrong once faces and vertices interleave. Rare in practice, so this is a
+    plain loop over lines, taken only when some face has a negative index.
+    """
+    counts = {"v": 0, "vt": 0, "vn": 0}
+    out = []
+    for line in text.splitlines():
+        words = line.split()
+        if words and words[0] in counts:
+            counts[words[0]] += 1
+        elif words and words[0] == "f":
+            corners = []
+            for corner in words[1:]:
+                parts = corner.split("/")
+                for i, key in enumerate(("v", "vt", "vn")[: len(parts)]):
+                    if parts[i].startswith("-"):
+                        parts[i] = str(counts[key] + int(parts[i]) + 1)
+                corners.append("/".join(parts))
+            line = "f " + " ".join(corners)
+        out.append(line)
+    return "\n".join(out) + "\n"
 
 
 # ---------------------------------------------------------------------------
@@ -383,116 +408,3 @@ def _checked(fmt, vertices, faces, normals, limits: MeshFileLimits) -> MeshData:
         if not usable or not np.any(normals != 0.0, axis=1).all():
             normals = None
     return MeshData(vertices, faces, normals)
-
-
-def mesh_arrays(data: MeshData, content: bytes) -> MeshArrays:
-    """The shape of a file mesh; its key is the content hash, as an asset id would be."""
-    key = "sha256:" + hashlib.sha256(content).hexdigest()
-    return MeshArrays.build(data.vertices, data.faces, data.normals, key)
-
-
-AssetSource = Callable[[str], "bytes | str | os.PathLike"]
-"""Asset id (``sha256:…``) → the file's bytes or a local path."""
-
-
-# ---------------------------------------------------------------------------
-# Resolving a scene's file and asset meshes
-
-
-def resolve_meshes(
-    scene: Scene,
-    *,
-    base_dir: str | os.PathLike | None = None,
-    assets: AssetSource | None = None,
-    limits: SceneLimits | None = None,
-    file_limits: MeshFileLimits | None = None,
-) -> Scene:
-    """The scene with every ``file`` and ``asset`` mesh read into arrays.
-
-    ``file`` paths resolve against ``base_dir`` (the scene file's folder) and
-    must stay inside it, symbolic links included; ``assets(id)`` gives an
-    asset's bytes or path (KeyError or FileNotFoundError when unknown).  One
-    file or asset named by many meshes is read once.  Raises SceneError naming
-    each bad mesh's field, and checks ``limits`` on the resolved scene.
-    """
-    file_limits = file_limits or MeshFileLimits()
-    cache: dict[str, MeshArrays] = {}
-    objects, errors = list(scene.objects), []
-    for i, obj in enumerate(objects):
-        if not isinstance(obj, Mesh) or obj.resolved:
-            continue
-        field = "file" if obj.file else "asset"
-        try:
-            if obj.file:
-                arrays = _cached(
-                    cache,
-                    "file:" + obj.file,
-                    lambda o=obj: _file_bytes(o.file, base_dir),
-                    obj.file,
-                    file_limits,
-                )
-            else:
-                arrays = _cached(
-                    cache, obj.asset, lambda o=obj: _asset_bytes(o.asset, assets), None, file_limits
-                )
-            objects[i] = obj.with_arrays(arrays)
-        except (MeshFileError, _SourceError) as exc:
-            errors.append(FieldError(f"objects[{i}].{field}", str(exc)))
-        except ValueError as exc:  # the transform overflows on the file's vertices
-            errors.append(
-                FieldError(f"objects[{i}].transform", str(exc).removeprefix("transform: "))
-            )
-    if errors:
-        raise SceneError(errors)
-    resolved = scene.model_copy(update={"objects": objects})
-    check_limits(resolved, limits or SceneLimits())
-    return resolved
-
-
-class _SourceError(Exception):
-    """A file or asset that cannot be fetched (missing, outside the folder, too big)."""
-
-
-def _cached(cache, name, fetch, file_name, limits: MeshFileLimits) -> MeshArrays:
-    if name not in cache:
-        content = fetch()
-        if not isinstance(content, (bytes, bytearray)):
-            content = _read_limited(Path(content), limits)
-        if len(content) > limits.max_bytes:
-            raise _SourceError(f"{len(content)} bytes exceed the limit of {limits.max_bytes} bytes")
-        data = read_mesh(bytes(content), sniff_format(content, file_name), limits=limits)
-        cache[name] = mesh_arrays(data, content)
-    return cache[name]
-
-
-def _read_limited(path: Path, limits: MeshFileLimits) -> bytes:
-    size = path.stat().st_size
-    if size > limits.max_bytes:
-        raise _SourceError(f"{size} bytes exceed the limit of {limits.max_bytes} bytes")
-    return path.read_bytes()
-
-
-def _file_bytes(name: str, base_dir) -> bytes | Path:
-    if base_dir is None:
-        raise _SourceError(
-            "a mesh file is read only by `brass render` beside the scene file; for the "
-            "service, upload the file (POST /v1/assets) and name it by its asset id"
-        )
-    root = Path(base_dir).resolve()
-    path = (root / name).resolve()
-    if not path.is_relative_to(root):
-        raise _SourceError(f"{name!r} leads outside the scene's folder (through a link)")
-    if not path.is_file():
-        raise _SourceError(f"no file {name!r} in the scene's folder {str(root)!r}")
-    return path
-
-
-def _asset_bytes(asset: str, assets: AssetSource | None):
-    if assets is None:
-        raise _SourceError("assets are not available here: render the scene through the service")
-    try:
-        return assets(asset)
-    except (KeyError, FileNotFoundError):
-        raise _SourceError(
-            f"unknown asset {asset}: upload the file first (POST /v1/assets)"
-        ) from None

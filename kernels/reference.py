@@ -36,7 +36,7 @@ Choices where the spec is silent (documented here once):
   interpolated normal of scene.md (barycentrics recomputed by the same
   Möller–Trumbore formula as the hit); a zero interpolated normal falls back
   to the geometric one.  File and asset meshes must be resolved first
-  (``kernels.meshio.resolve_meshes``).
+  (``kernels.meshresolve.resolve_meshes``).
 * The reflected direction ``d - 2 (d·N) N`` is used as given (not
   renormalised; in float64 it is unit to rounding).  Reflection stops when
   depth reaches ``max_depth`` or the surface's k_r is 0.

@@ -178,7 +178,7 @@ class Mesh(_Optional):
 
     Exactly one source: ``vertices`` + ``faces`` (+ optional ``normals``), ``asset``
     or ``file``.  A file or asset mesh has no arrays until
-    :func:`kernels.meshio.resolve_meshes` reads it (:attr:`resolved` says so).
+    :func:`kernels.meshresolve.resolve_meshes` reads it (:attr:`resolved` says so).
     """
 
     type: Literal["mesh"]
@@ -232,7 +232,7 @@ class Mesh(_Optional):
         if self._arrays is None:
             source = f"file {self.file!r}" if self.file else f"asset {self.asset}"
             raise ValueError(
-                f"the mesh's {source} has not been read: call kernels.meshio.resolve_meshes first"
+                f"the mesh's {source} has not been read: call kernels.meshresolve.resolve_meshes first"
             )
         return self._arrays
 

@@ -48,7 +48,7 @@ def read_scene_file(path: str) -> bytes:
 def cmd_render(args: argparse.Namespace) -> int:
     """Render a scene file locally and write the image."""
     from kernels.image import write_image
-    from kernels.meshio import resolve_meshes
+    from kernels.meshresolve import resolve_meshes
     from kernels.render import Renderer, RenderError
     from kernels.scene import SceneError, parse_scene
 

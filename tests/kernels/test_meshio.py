@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from kernels.meshio import MeshFileError, MeshFileLimits, read_mesh, resolve_meshes, sniff_format
+from kernels.meshio import MeshFileError, MeshFileLimits, read_mesh, sniff_format
+from kernels.meshresolve import resolve_meshes
 from kernels.reference import render_reference
 from kernels.scene import SceneError, SceneLimits, parse_scene
 
@@ -119,6 +120,22 @@ f 1//2 2//2 4//2
     for t, n in zip(tris.tolist(), corner_normals.tolist(), strict=True):
         expected = [0, 1, 0] if t == [[0, 0, 0], [1, 0, 0], [0, 1, 0]] else [0, 0, 1]
         assert n == [expected] * 3, (t, n)
+
+
+def test_obj_relative_indices_count_back_from_the_latest_vertex():
+    text = b"""v 0 0 0
+v 1 0 0
+v 0 1 0
+vn 0 0 1
+f -3//-1 -2//-1 -1//-1
+v 5 5 5
+v 6 5 5
+v 5 6 5
+f -3 -2 -1
+"""
+    data = read_mesh(text, "obj")
+    got = sorted(data.vertices[data.faces].tolist())
+    assert got == [[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[5, 5, 5], [6, 5, 5], [5, 6, 5]]]
 
 
 def test_obj_export_round_trip():
