@@ -213,6 +213,18 @@ class Mesh(_Optional):
         self._arrays = MeshArrays.build(self.vertices, self.faces, self.normals)
         return self
 
+    def _identity(self) -> tuple:
+        # The arrays compare through their hash (numpy arrays have no truth value).
+        return (self.shape_key, self.asset, self.file, self.transform, self.material)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Mesh):
+            return NotImplemented
+        return self._identity() == other._identity()
+
+    def __hash__(self) -> int:
+        return hash(self._identity())
+
     def with_arrays(self, arrays: MeshArrays) -> Mesh:
         """This file or asset mesh with the arrays read from its file (already checked)."""
         if arrays.normals is not None and not np.isfinite(arrays.normals).all():

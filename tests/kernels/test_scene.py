@@ -919,6 +919,13 @@ def test_inline_mesh_arrays_and_shape_keys():
         asset.objects[3].triangle_array()
 
 
+def test_scenes_with_meshes_compare_and_hash():
+    a, b = parse_scene(BASE), parse_scene(BASE)
+    assert a == b and hash(a.objects[3]) == hash(b.objects[3])
+    assert a != parse_scene(doc(**{"objects.3.faces": [[0, 1, 2]]}))
+    assert a != parse_scene(doc(**{"objects.3.transform": SCALE2}))
+
+
 def test_numpy_arrays_from_python_code_are_accepted_and_checked():
     mesh = Mesh(
         type="mesh",
