@@ -310,7 +310,11 @@ def _gltf_json(data: bytes, fmt: str) -> dict:
     return doc
 
 
-def _check_gltf_doc(doc: dict, fmt: str, limits: MeshFileLimits) -> None:
+_GLTF_COMPONENT = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+_GLTF_TYPE = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+def _check_gltf_doc(doc: dict, fmt: str, limits: MeshFileLimits, size_limit: int) -> None:
     for kind in ("buffers", "images"):
         for i, item in enumerate(doc.get(kind) or []):
             uri = item.get("uri") if isinstance(item, dict) else None
@@ -325,6 +329,15 @@ def _check_gltf_doc(doc: dict, fmt: str, limits: MeshFileLimits) -> None:
         count = acc.get("count") if isinstance(acc, dict) else None
         if not isinstance(count, int) or not 0 <= count <= cap:
             raise MeshFileError(fmt, f"accessors[{i}].count is {count!r}: over the limit of {cap}")
+        # An accessor's array is at most as big as the file (its data lives in
+        # it); one without a bufferView would be zeros of any size: refuse that.
+        size = _GLTF_COMPONENT.get(acc.get("componentType"), 4) * _GLTF_TYPE.get(
+            acc.get("type"), 16
+        )
+        if count * size > size_limit:
+            raise MeshFileError(
+                fmt, f"accessors[{i}] needs {count * size} bytes, more than the file's {size_limit}"
+            )
 
 
 def _read_gltf(data: bytes, fmt: str, limits: MeshFileLimits):
@@ -332,7 +345,7 @@ def _read_gltf(data: bytes, fmt: str, limits: MeshFileLimits):
     from trimesh.scene.transforms import SceneGraph
 
     doc = _gltf_json(data, fmt)
-    _check_gltf_doc(doc, fmt, limits)
+    _check_gltf_doc(doc, fmt, limits, len(data))
     if fmt == "glb":
         kw = load_glb(io.BytesIO(data), skip_materials=True, merge_primitives=False)
     else:

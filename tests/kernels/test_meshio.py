@@ -206,6 +206,9 @@ def test_counts_over_the_limits_are_refused_before_reading():
     doc["accessors"][0]["count"] = 10**12
     with pytest.raises(MeshFileError, match=r"accessors\[0\].count"):
         read_mesh(json.dumps(doc).encode(), "gltf")
+    doc["accessors"][0]["count"] = 10_000_000  # within the count limit, far beyond the file
+    with pytest.raises(MeshFileError, match=r"accessors\[0\] needs \d+ bytes, more than the file"):
+        read_mesh(json.dumps(doc).encode(), "gltf")
 
 
 @pytest.mark.parametrize(
