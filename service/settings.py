@@ -120,7 +120,15 @@ class Settings(BaseSettings):
     )
     max_primitives: Annotated[int, Field(ge=1)] = Field(
         _SCENE_DEFAULTS.max_primitives,
-        description="spheres + planes + triangles + mesh faces (422 beyond)",
+        description="spheres + planes + triangles + mesh faces, each shape counted once (422 beyond)",
+    )
+    max_vertices: Annotated[int, Field(ge=1)] = Field(
+        _SCENE_DEFAULTS.max_vertices,
+        description="mesh vertices, each shape counted once (422 beyond)",
+    )
+    max_image_side: Annotated[int, Field(ge=1)] = Field(
+        _SCENE_DEFAULTS.max_image_side,
+        description="camera.width and camera.height each (422 beyond)",
     )
     max_lights: Annotated[int, Field(ge=0)] = Field(
         _SCENE_DEFAULTS.max_lights, description="lights in a scene (422 beyond)"
@@ -150,6 +158,8 @@ class Settings(BaseSettings):
         return SceneLimits(
             max_pixel_samples=self.max_pixel_samples,
             max_primitives=self.max_primitives,
+            max_vertices=self.max_vertices,
+            max_image_side=self.max_image_side,
             max_lights=self.max_lights,
             max_materials=self.max_materials,
         )

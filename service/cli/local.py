@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from service.cli import common
 from service.cli.common import EXIT_FAILED, EXIT_OK, EXIT_USAGE, fail
@@ -53,7 +54,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         scene = resolve_meshes(scene, base_dir=Path(args.scene).resolve().parent)
     except SceneError as exc:
         lines = "\n".join(f"  {e}" for e in exc.errors)
-        return _fail(EXIT_USAGE, f"{args.scene}: a mesh cannot be read:\n{lines}")
+        return fail(EXIT_USAGE, f"{args.scene}: a mesh cannot be read:\n{lines}")
     try:
         result = Renderer(_device(args)).render(scene, robust=not args.naive)
     except RenderError as exc:
