@@ -18,28 +18,24 @@ rows a claim or a reap is about to change, and how to serialise migrations.
   (a restarted server, a dropped connection) are *transient*: the store retries
   them (:meth:`Backend.is_transient`).
 
-SQLite has no notifications, so the SQLite backend makes its own, for the processes
-of one host (a SQLite file cannot be shared further): each idle worker binds a Unix
-datagram socket in a directory named after the database file, and a transaction that
-makes a job claimable sends one byte to each (:class:`SocketListener`). A small job
-then starts within milliseconds instead of after the idle poll.
+SQLite has no notifications, so the SQLite backend makes its own for the processes
+of one host (:class:`jobs.wakeups.SocketListener`). Both backends name their clock
+(:attr:`Backend.NOW_SQL`, read by :meth:`jobs.db.Database.now` inside a transaction).
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
-import logging
 import os
-import socket
 import tempfile
-import time
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection, Engine, make_url
+
+from jobs.wakeups import CHANNEL, PgListener, SocketListener, application_name
 
 __all__ = [
     "Backend",
@@ -50,17 +46,15 @@ __all__ = [
     "backend_for",
 ]
 
-log = logging.getLogger("brass.store")
-
 _WRITE = "brass_write"
-CHANNEL = "brass_jobs"
-"""The LISTEN/NOTIFY channel: a job may be claimable now."""
 
 
 class Backend:
     """The portable defaults (what PostgreSQL needs, mostly)."""
 
     name = "generic"
+    NOW_SQL = "SELECT clock_timestamp()"
+    """The database's time at this moment (not the transaction's start)."""
 
     def __init__(self, url: str):
         self.url = make_url(url)
@@ -87,6 +81,10 @@ class Backend:
     def migration_lock(self, conn: Connection) -> None:
         """Called inside the migration transaction, before Alembic runs."""
 
+    def submit_lock(self, conn: Connection) -> None:
+        """Serialise submissions that check the queue depth (called first in the
+        transaction): the count and the insert become one step."""
+
     def notify_submitted(self, conn: Connection) -> None:
         """Called in a transaction that made a job claimable (submit, release, reap)."""
 
@@ -107,6 +105,8 @@ class Backend:
 class SQLiteBackend(Backend):
     name = "sqlite"
     busy_timeout_ms = 30_000
+    # SQLite's own clock (the host's), to the millisecond, as UTC text.
+    NOW_SQL = "SELECT strftime('%Y-%m-%d %H:%M:%f', 'now')"
 
     def create_engine(self) -> Engine:
         database = self.url.database
@@ -148,8 +148,9 @@ class SQLiteBackend(Backend):
         if not database or database == ":memory:" or database.startswith("file:"):
             return None
         # AF_UNIX paths are limited to 108 bytes: a short directory keyed by the file
+        # and the user (it must be this user's own: see jobs.wakeups.private_dir)
         key = hashlib.sha256(str(Path(database).resolve()).encode()).hexdigest()[:16]
-        return Path(tempfile.gettempdir()) / f"brass-wake-{key}"
+        return Path(tempfile.gettempdir()) / f"brass-wake-{os.getuid()}-{key}"
 
     @property
     def notifies(self) -> bool:
@@ -179,6 +180,7 @@ class SQLiteBackend(Backend):
 class PostgresBackend(Backend):
     name = "postgresql"
     _MIGRATION_LOCK = 0x62726173  # "bras"
+    _SUBMIT_LOCK = 0x62727371  # "brsq"
 
     def create_engine(self) -> Engine:
         # pool_pre_ping: a pooled connection that a restarted server dropped is
@@ -189,11 +191,14 @@ class PostgresBackend(Backend):
             pool_size=5,
             max_overflow=20,
             pool_timeout=30,
-            connect_args={"connect_timeout": 10, "application_name": _application_name()},
+            connect_args={"connect_timeout": 10, "application_name": application_name()},
         )
 
     def migration_lock(self, conn: Connection) -> None:
         conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": self._MIGRATION_LOCK})
+
+    def submit_lock(self, conn: Connection) -> None:
+        conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": self._SUBMIT_LOCK})
 
     def notify_submitted(self, conn: Connection) -> None:
         # Delivered at commit; several in one transaction are folded into one.
@@ -216,129 +221,6 @@ class PostgresBackend(Backend):
         # psycopg's OperationalError: connection refused or lost, the server shutting
         # down or starting up, a deadlock or serialisation failure (all worth a retry).
         return isinstance(exc, sa.exc.OperationalError)
-
-
-def _application_name() -> str:
-    return f"brass:{socket.gethostname()}:{os.getpid()}"[:63]
-
-
-class PgListener:
-    """``LISTEN brass_jobs`` on a dedicated autocommit psycopg connection.
-
-    :meth:`wait` returns True when a notification arrived (or the connection was just
-    (re)opened, when one may have been missed), False after ``timeout`` seconds of
-    silence. A lost connection is reopened on a later call, at most once a second;
-    meanwhile :meth:`wait` just sleeps, so a worker falls back to polling.
-    """
-
-    RECONNECT_SECONDS = 1.0
-
-    def __init__(self, conninfo: str):
-        self.conninfo = conninfo
-        self._conn = None
-        self._retry_at = 0.0
-
-    def _connect(self) -> bool:
-        import psycopg
-
-        if time.monotonic() < self._retry_at:
-            return False
-        try:
-            conn = psycopg.connect(
-                self.conninfo,
-                autocommit=True,
-                connect_timeout=5,
-                application_name=_application_name() + ":listen",
-            )
-            conn.execute(f"LISTEN {CHANNEL}")
-        except psycopg.Error as exc:
-            self._retry_at = time.monotonic() + self.RECONNECT_SECONDS
-            log.warning("LISTEN %s: cannot connect (%s); polling meanwhile", CHANNEL, exc)
-            return False
-        self._conn = conn
-        return True
-
-    def wait(self, timeout: float) -> bool:
-        import psycopg
-
-        if self._conn is None:
-            if self._connect():
-                return True  # notifications sent while we were away are lost: look now
-            time.sleep(timeout)
-            return False
-        try:
-            # (The generator holds the connection's lock until it is closed: never
-            # nest a second notifies() inside it.)
-            notified = bool(list(self._conn.notifies(timeout=timeout, stop_after=1)))
-            if notified:
-                # Several submissions wake us once: drain what is already here.
-                list(self._conn.notifies(timeout=0.001))
-            return notified
-        except psycopg.Error as exc:
-            log.warning("LISTEN %s: connection lost (%s)", CHANNEL, exc)
-            self.close()
-            self._retry_at = time.monotonic() + self.RECONNECT_SECONDS
-            return True
-
-    def close(self) -> None:
-        if self._conn is not None:
-            with contextlib.suppress(Exception):
-                self._conn.close()
-            self._conn = None
-
-
-class SocketListener:
-    """Wake-ups between the processes of one host: a Unix datagram socket per idle
-    worker in ``directory``; :meth:`wake_all` sends each one byte.
-
-    :meth:`wait` returns True when woken, False after ``timeout`` seconds. A socket
-    left by a killed process refuses the byte and is removed by the next sender.
-    """
-
-    def __init__(self, directory: Path):
-        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
-        self.path = directory / f"{os.getpid()}-{uuid.uuid4().hex[:8]}.sock"
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self._sock.bind(str(self.path))
-
-    @staticmethod
-    def wake_all(directory: Path) -> None:
-        try:
-            paths = list(directory.glob("*.sock"))
-        except OSError:
-            return
-        if not paths:
-            return
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
-            s.setblocking(False)
-            for path in paths:
-                try:
-                    s.sendto(b"!", str(path))
-                except (ConnectionRefusedError, FileNotFoundError):
-                    with contextlib.suppress(OSError):
-                        path.unlink()  # its process is gone
-                except OSError:
-                    pass  # a full queue: that worker is awake already
-
-    def wait(self, timeout: float) -> bool:
-        self._sock.settimeout(max(timeout, 0.0001))
-        try:
-            self._sock.recv(64)
-        except TimeoutError:
-            return False
-        # Several submissions wake us once: drain what is already here
-        self._sock.setblocking(False)
-        with contextlib.suppress(BlockingIOError):
-            while self._sock.recv(64):
-                pass
-        return True
-
-    def close(self) -> None:
-        self._sock.close()
-        with contextlib.suppress(OSError):
-            self.path.unlink()
-        with contextlib.suppress(OSError):
-            self.path.parent.rmdir()  # the last listener out tidies up
 
 
 def backend_for(url: str) -> Backend:

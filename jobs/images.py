@@ -1,12 +1,14 @@
 """Finished images, under names this module makes: on disk, or in the database.
 
-Two stores behind one interface (``put``, ``get_bytes``, ``exists``, ``delete``,
-``keys``, ``created``, ``prune_cache``); :func:`open_image_store` picks one by the
-job store's database: files for SQLite (one machine), the database for PostgreSQL,
-so that every API host serves every image and no directory is shared between hosts.
+Two stores behind one :class:`ImageStore` protocol; :func:`open_image_store` picks
+one by the job store's database: files for SQLite (one machine), the database for
+PostgreSQL, so that every API host serves every image and no directory is shared
+between hosts. Both go through the public database layer (:mod:`jobs.db`); this
+module imports OpenImageIO only when it encodes or converts an image, so the API
+process stays free of it until it converts one.
 
-Files (:class:`ImageStore`)
----------------------------
+Files (:class:`FileImageStore`)
+-------------------------------
 
 Layout (``<data_dir>/images/``)::
 
@@ -19,18 +21,25 @@ built, so no user text ever reaches the file system. Each attempt has its own
 directory, so a worker that lost its lease can never overwrite (or delete) the image
 of the attempt that replaced it.
 
-Files are written by OpenImageIO (:mod:`kernels.image`) to a temporary name and then
-hard-linked into place, which fails if the name exists: the master is written once
-and never replaced; the directory is fsynced so a finished image survives a crash.
+Files are written with :func:`kernels.files.atomic_write` (``once=True``): under a
+temporary name, fsynced, then hard-linked into place, which fails if the name
+exists: the master is written once and never replaced, and survives a crash.
 
 The database (:class:`DatabaseImageStore`)
 ------------------------------------------
 The float master, EXR-encoded once, is a row of the ``images`` table (``bytea`` on
 PostgreSQL), inserted only while the attempt still holds its job (the job row is
 share-locked meanwhile, so a reap cannot take the job up mid-insert; a stale attempt
-gets :class:`NotOwned`). Conversions (and the master itself, once read) are cached
-per host under ``<data_dir>/image-cache/images/`` in the same layout as the file store;
-:meth:`DatabaseImageStore.prune_cache` drops cached images the database no longer has.
+gets :class:`NotOwned`). The master, once read, and its conversions are cached per
+host under ``<data_dir>/image-cache/images/`` by a :class:`FileImageStore` (the same
+layout); :meth:`DatabaseImageStore.prune_cache` drops cached images the database no
+longer has.
+
+Conversions
+-----------
+Converting decodes the whole float master (12 bytes a pixel) and encodes it again:
+:data:`MAX_CONVERT_PIXELS` bounds what ``get_bytes`` converts on demand; a larger
+image raises :class:`ImageTooLarge` (its EXR master is still served as it is).
 """
 
 from __future__ import annotations
@@ -39,33 +48,65 @@ import contextlib
 import os
 import re
 import shutil
-import uuid
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol, runtime_checkable
 
-import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 
-from kernels.image import FORMATS, encode_image, read_image, write_image
-
-if TYPE_CHECKING:
-    from jobs.store import JobStore
+from jobs.db import Database
+from jobs.schema import images as images_t
+from jobs.schema import jobs as jobs_t
+from kernels.files import atomic_write, fsync_dir
 
 __all__ = [
+    "MAX_CONVERT_PIXELS",
     "DatabaseImageStore",
+    "FileImageStore",
     "ImageStore",
+    "ImageTooLarge",
     "NotOwned",
     "image_key",
     "open_image_store",
     "parse_image_key",
 ]
 
+MAX_CONVERT_PIXELS = 4096 * 4096
+"""The most pixels :meth:`ImageStore.get_bytes` converts on demand (see the module
+docstring and ``docs/service.md`` for the memory this takes)."""
+
 
 class NotOwned(Exception):
     """The attempt no longer holds its job (cancelled or taken up again): its image
     was not stored."""
+
+
+class ImageTooLarge(Exception):
+    """The image has more pixels than a conversion on demand may decode."""
+
+    def __init__(self, width: int, height: int, max_pixels: int):
+        super().__init__(
+            f"the image is {width}x{height} = {width * height} pixels, more than the "
+            f"{max_pixels} converted on demand: fetch it as exr (the stored master) and "
+            f"convert it locally"
+        )
+        self.width, self.height, self.max_pixels = width, height, max_pixels
+
+
+@runtime_checkable
+class ImageStore(Protocol):
+    """What workers, the API and the sweep need of an image store."""
+
+    def put(self, job_id: str, attempt: int, image, metadata: dict) -> str: ...
+    def get_bytes(self, image_key: str, format: str, *, max_pixels: int = ...) -> bytes: ...
+    def exists(self, image_key: str) -> bool: ...
+    def created(self, image_key: str) -> float | None: ...
+    def delete(self, image_key: str) -> None: ...
+    def keys(self) -> Iterator[str]: ...
+    def orphans(self, db: Database, created_before: float) -> list[str]: ...
+    def prune_cache(self) -> int: ...
 
 
 _JOB_ID = re.compile(r"[0-9a-f]{32}")
@@ -92,15 +133,44 @@ def parse_image_key(key: str) -> tuple[str, int]:
     return m.group(1), int(m.group(2))
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _database(store) -> Database:
+    """The :class:`Database` of a JobStore (or a Database itself)."""
+    return store if isinstance(store, Database) else store.db
 
 
-class ImageStore:
+def _write_master(path: Path, image, metadata: dict) -> None:
+    from kernels.image import write_image
+
+    atomic_write(
+        path, lambda tmp: write_image(tmp, image, format="exr", metadata=metadata), once=True
+    )
+
+
+def _convert(master: Path, format: str, max_pixels: int) -> bytes:
+    """``master`` (EXR) encoded as ``format``, refusing more than ``max_pixels``
+    before decoding any (the header says how many)."""
+    import OpenImageIO as oiio
+
+    from kernels.image import encode_image, read_image
+
+    inp = oiio.ImageInput.open(str(master))
+    if inp is None:
+        message = oiio.geterror()  # always retrieve it: OIIO complains at exit otherwise
+        if not master.exists():
+            raise FileNotFoundError(master)
+        raise ValueError(f"cannot read the image master {master}: {message}")
+    width, height = inp.spec().width, inp.spec().height
+    inp.close()
+    if width * height > max_pixels:
+        raise ImageTooLarge(width, height, max_pixels)
+    pixels, found = read_image(master, "exr")
+    metadata = {k: v for k, v in found.items() if k.startswith("brass:") or k in _CARRIED}
+    return encode_image(pixels, format, metadata=metadata)
+
+
+class FileImageStore:
+    """Images as files under ``<data_dir>/images``."""
+
     def __init__(self, data_dir: str | os.PathLike):
         self.root = Path(data_dir) / "images"
         self.root.mkdir(parents=True, exist_ok=True)
@@ -109,25 +179,23 @@ class ImageStore:
         job_id, _ = parse_image_key(key)
         return self.root / job_id[:2] / key
 
-    def _write_once(self, path: Path, image: np.ndarray, fmt: str, metadata: dict) -> None:
-        """Write ``path`` with OIIO; FileExistsError if it exists already."""
-        tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex}{path.suffix}")
-        try:
-            write_image(tmp, image, format=fmt, metadata=metadata)
-            os.link(tmp, path)
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-        _fsync_dir(path.parent)
-
-    def put(self, job_id: str, attempt: int, image: np.ndarray, metadata: dict) -> str:
-        """Write the float master of ``job_id``'s ``attempt`` once, as EXR; its key."""
+    def put(self, job_id: str, attempt: int, image, metadata: dict) -> str:
+        """Write the float master of ``job_id``'s ``attempt`` once, as EXR; its key.
+        FileExistsError if it exists already."""
         key = image_key(job_id, attempt)
         directory = self._dir(key)
         directory.mkdir(parents=True, exist_ok=True)
-        _fsync_dir(directory.parent)
-        self._write_once(directory / MASTER, image, "exr", metadata)
+        fsync_dir(directory.parent)
+        _write_master(directory / MASTER, image, metadata)
         return key
+
+    def put_master(self, image_key: str, data: bytes) -> None:
+        """Cache an EXR master's bytes under ``image_key`` (a database store's cache);
+        no error if a concurrent request cached it first (the same bytes)."""
+        directory = self._dir(image_key)
+        directory.mkdir(parents=True, exist_ok=True)
+        with contextlib.suppress(FileExistsError):
+            atomic_write(directory / MASTER, data, once=True, durable=False)
 
     def path(self, image_key: str) -> Path:
         """The master's path (it may be gone)."""
@@ -143,35 +211,29 @@ class ImageStore:
         except FileNotFoundError:
             return None
 
-    def prune_cache(self) -> int:
-        """Nothing to do: the files are the images themselves."""
-        return 0
+    def get_bytes(
+        self, image_key: str, format: str, *, max_pixels: int = MAX_CONVERT_PIXELS
+    ) -> bytes:
+        """The image as a ``format`` file (png, jpg, exr, tiff; aliases too),
+        converted from the master on first request and cached. FileNotFoundError once
+        deleted; :class:`ImageTooLarge` for a conversion over ``max_pixels``."""
+        from kernels.image import FORMATS, normalize_format
 
-    def get_bytes(self, image_key: str, format: str) -> bytes:
-        """The image as a ``format`` file (png, jpg, exr, tiff), converted from the
-        master on first request and cached. FileNotFoundError once deleted."""
-        if format not in FORMATS:
-            raise ValueError(
-                f"unsupported image format {format!r}; supported: {', '.join(FORMATS)}"
-            )
-        directory = self._dir(image_key)
-        master = directory / MASTER
+        format = normalize_format(format)
+        master = self.path(image_key)
         if format == "exr":
             return master.read_bytes()
-        cached = directory / f"image{FORMATS[format].extension}"
+        cached = master.with_name(f"image{FORMATS[format].extension}")
         with contextlib.suppress(FileNotFoundError):
             return cached.read_bytes()
-        pixels, found = read_image(master)  # FileNotFoundError if deleted
-        metadata = {k: v for k, v in found.items() if k.startswith("brass:") or k in _CARRIED}
+        data = _convert(master, format, max_pixels)  # FileNotFoundError if deleted
         try:
-            self._write_once(cached, pixels, format, metadata)
+            atomic_write(cached, data, once=True, durable=False)
         except FileExistsError:
             pass  # a concurrent request converted it first: same bytes
-        except (OSError, ValueError):
-            if not master.exists():  # deleted while converting
-                raise FileNotFoundError(master) from None
-            raise
-        return cached.read_bytes()
+        except FileNotFoundError:
+            raise FileNotFoundError(master) from None  # deleted while converting
+        return data
 
     def delete(self, image_key: str) -> None:
         """Remove the image and its conversions (no error if already gone)."""
@@ -180,7 +242,7 @@ class ImageStore:
         shutil.rmtree(self._dir(image_key), ignore_errors=True)
 
     def keys(self) -> Iterator[str]:
-        """Every image key on disk (for sweeping orphans)."""
+        """Every image key on disk."""
         for shard in self.root.iterdir():
             if not shard.is_dir():
                 continue
@@ -188,139 +250,134 @@ class ImageStore:
                 if _KEY.fullmatch(entry.name) and entry.name[:2] == shard.name:
                     yield entry.name
 
+    def orphans(self, db: Database, created_before: float) -> list[str]:
+        """Keys of images stored before ``created_before`` (POSIX seconds) that no job
+        in ``db`` points at, or whose job's image has expired."""
+        keys = list(self.keys())
+        live: set[str] = set()
+        for i in range(0, len(keys), 500):
+            ids = [parse_image_key(k)[0] for k in keys[i : i + 500]]
+            stmt = sa.select(jobs_t.c.image_key).where(
+                jobs_t.c.id.in_(ids), jobs_t.c.expired == sa.false()
+            )
+            live.update(k for (k,) in db.all(stmt) if k)
+        return [
+            k
+            for k in keys
+            if k not in live
+            and (created := self.created(k)) is not None
+            and created <= created_before
+        ]
 
-def _check_format(format: str) -> None:
-    if format not in FORMATS:
-        raise ValueError(f"unsupported image format {format!r}; supported: {', '.join(FORMATS)}")
+    def prune_cache(self) -> int:
+        """Nothing to do: the files are the images themselves."""
+        return 0
 
 
 class DatabaseImageStore:
-    """Images in the job store's database (the ``images`` table); conversions cached
-    under ``<data_dir>/image-cache`` on this host. The same interface as
-    :class:`ImageStore`; ``put`` raises :class:`NotOwned` for a stale attempt."""
+    """Images in the job store's database (the ``images`` table); the master and its
+    conversions cached under ``<data_dir>/image-cache`` on this host. ``put`` raises
+    :class:`NotOwned` for a stale attempt. ``store``: a JobStore or its Database."""
 
-    def __init__(self, store: JobStore, data_dir: str | os.PathLike):
-        from jobs.schema import images, jobs
+    def __init__(self, store, data_dir: str | os.PathLike):
+        self.db = _database(store)
+        self.cache = FileImageStore(Path(data_dir) / "image-cache")
 
-        self.store = store
-        self._images = images
-        self._jobs = jobs
-        # A file store used as this host's cache: the same names and layout.
-        self.cache = ImageStore(Path(data_dir) / "image-cache")
-
-    def put(self, job_id: str, attempt: int, image: np.ndarray, metadata: dict) -> str:
+    def put(self, job_id: str, attempt: int, image, metadata: dict) -> str:
         """Store the float master of ``job_id``'s ``attempt`` once, as EXR, if that
         attempt still holds the job; its key. FileExistsError if stored already."""
+        from kernels.image import encode_image
+
         key = image_key(job_id, attempt)
         data = encode_image(image, "exr", metadata=metadata)
-        t, jobs = self._images, self._jobs
-        store = self.store
-
-        def insert(retrying: bool) -> None:
-            with store.backend.write(store.engine) as conn:
-                owned = conn.execute(
-                    store.backend.share_rows(
-                        sa.select(jobs.c.id).where(
-                            jobs.c.id == job_id,
-                            jobs.c.attempts == attempt,
-                            jobs.c.status == "running",
-                        )
-                    )
-                ).first()
-                if owned is None:
-                    raise NotOwned(f"job {job_id} is no longer held by attempt {attempt}")
-                if (
-                    retrying
-                    and conn.execute(sa.select(t.c.image_key).where(t.c.image_key == key)).first()
-                ):
-                    return  # the first try's commit went through
-                conn.execute(
-                    t.insert().values(
-                        image_key=key,
-                        job_id=job_id,
-                        attempt=attempt,
-                        format="exr",
-                        bytes=data,
-                        created_at=store.now(),
-                    )
-                )
-
         try:
-            store._retrying(insert)
+            self.db.run(lambda retrying: self._insert(key, job_id, attempt, data, retrying))
         except IntegrityError:
             raise FileExistsError(key) from None
         return key
 
-    def _master(self, key: str) -> bytes:
-        t = self._images
-        stmt = sa.select(t.c.bytes).where(t.c.image_key == key)
-        rows = self.store._retrying(lambda _: self.store._all(stmt))
-        if not rows:
-            raise FileNotFoundError(key)
-        return bytes(rows[0][0])
+    def _insert(self, key: str, job_id: str, attempt: int, data: bytes, retrying: bool) -> None:
+        t = images_t
+        with self.db.write() as conn:
+            owned = conn.execute(
+                self.db.backend.share_rows(
+                    sa.select(jobs_t.c.id).where(
+                        jobs_t.c.id == job_id,
+                        jobs_t.c.attempts == attempt,
+                        jobs_t.c.status == "running",
+                    )
+                )
+            ).first()
+            if owned is None:
+                raise NotOwned(f"job {job_id} is no longer held by attempt {attempt}")
+            if (
+                retrying
+                and conn.execute(sa.select(t.c.image_key).where(t.c.image_key == key)).first()
+            ):
+                return  # the first try's commit went through
+            conn.execute(
+                t.insert().values(
+                    image_key=key,
+                    job_id=job_id,
+                    attempt=attempt,
+                    format="exr",
+                    bytes=data,
+                    created_at=self.db.now(conn),
+                )
+            )
 
     def exists(self, image_key: str) -> bool:
         parse_image_key(image_key)
         return self.created(image_key) is not None
 
     def created(self, image_key: str) -> float | None:
-        t = self._images
-        stmt = sa.select(t.c.created_at).where(t.c.image_key == image_key)
-        rows = self.store._retrying(lambda _: self.store._all(stmt))
+        rows = self.db.all(
+            sa.select(images_t.c.created_at).where(images_t.c.image_key == image_key)
+        )
         return rows[0][0].timestamp() if rows else None
 
-    def get_bytes(self, image_key: str, format: str) -> bytes:
-        """The image as a ``format`` file: from this host's cache, else converted from
-        the master read from the database (then cached). FileNotFoundError once deleted."""
-        _check_format(format)
-        directory = self.cache._dir(image_key)  # checks the key
-        name = MASTER if format == "exr" else f"image{FORMATS[format].extension}"
-        with contextlib.suppress(FileNotFoundError):
-            return (directory / name).read_bytes()
-        master = self._master(image_key)
-        directory.mkdir(parents=True, exist_ok=True)
-        if format == "exr":
-            data = master
-        else:
-            pixels, found = read_image(master, "exr")
-            metadata = {k: v for k, v in found.items() if k.startswith("brass:") or k in _CARRIED}
-            data = encode_image(pixels, format, metadata=metadata)
-        tmp = directory / f".{name}.{uuid.uuid4().hex}"
-        try:
-            tmp.write_bytes(data)
-            os.link(tmp, directory / name)
-        except FileExistsError:
-            pass  # a concurrent request cached it first: same bytes
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-        return data
+    def get_bytes(
+        self, image_key: str, format: str, *, max_pixels: int = MAX_CONVERT_PIXELS
+    ) -> bytes:
+        """The image as a ``format`` file: from this host's cache, else from the
+        master read from the database (then cached, and converted from there).
+        FileNotFoundError once deleted; :class:`ImageTooLarge` as the file store."""
+        from kernels.image import normalize_format
+
+        format = normalize_format(format)
+        if not self.cache.exists(image_key):  # checks the key
+            self.cache.put_master(image_key, self.master(image_key))
+        return self.cache.get_bytes(image_key, format, max_pixels=max_pixels)
+
+    def master(self, image_key: str) -> bytes:
+        """The EXR master's bytes, from the database. FileNotFoundError if gone."""
+        rows = self.db.all(sa.select(images_t.c.bytes).where(images_t.c.image_key == image_key))
+        if not rows:
+            raise FileNotFoundError(image_key)
+        return bytes(rows[0][0])
 
     def delete(self, image_key: str) -> None:
         """Remove the image from the database and this host's cache (no error if gone)."""
         parse_image_key(image_key)
-        t = self._images
-        store = self.store
 
         def delete(_):
-            with store.backend.write(store.engine) as conn:
-                conn.execute(t.delete().where(t.c.image_key == image_key))
+            with self.db.write() as conn:
+                conn.execute(images_t.delete().where(images_t.c.image_key == image_key))
 
-        store._retrying(delete)
+        self.db.run(delete)
         self.cache.delete(image_key)
 
     def keys(self) -> Iterator[str]:
         """Every image key in the database."""
-        stmt = sa.select(self._images.c.image_key).order_by(self._images.c.image_key)
-        for (key,) in self.store._retrying(lambda _: self.store._all(stmt)):
+        stmt = sa.select(images_t.c.image_key).order_by(images_t.c.image_key)
+        for (key,) in self.db.all(stmt):
             yield key
 
-    def orphans(self, created_before: float) -> list[str]:
+    def orphans(self, db: Database, created_before: float) -> list[str]:
         """Keys of images stored before ``created_before`` (POSIX seconds) that no job
-        points at, or whose job's image has expired (one query, for the sweep)."""
-        from datetime import UTC, datetime
-
-        t, jobs = self._images, self._jobs
+        points at, or whose job's image has expired (one query; ``db`` is the job
+        store's database, which holds these images too)."""
+        t, jobs = images_t, jobs_t
         cutoff = datetime.fromtimestamp(created_before, UTC)
         stmt = (
             sa.select(t.c.image_key)
@@ -334,18 +391,17 @@ class DatabaseImageStore:
                 ),
             )
         )
-        return [key for (key,) in self.store._retrying(lambda _: self.store._all(stmt))]
+        return [key for (key,) in db.all(stmt)]
 
     def prune_cache(self) -> int:
         """Drop this host's cached copies of images the database no longer has (expired
         or deleted on another host); how many."""
         cached = list(self.cache.keys())
         pruned = 0
-        t = self._images
         for i in range(0, len(cached), 500):
             batch = cached[i : i + 500]
-            stmt = sa.select(t.c.image_key).where(t.c.image_key.in_(batch))
-            live = {k for (k,) in self.store._retrying(lambda _, s=stmt: self.store._all(s))}
+            stmt = sa.select(images_t.c.image_key).where(images_t.c.image_key.in_(batch))
+            live = {k for (k,) in self.db.all(stmt)}
             for key in batch:
                 if key not in live:
                     self.cache.delete(key)
@@ -353,9 +409,11 @@ class DatabaseImageStore:
         return pruned
 
 
-def open_image_store(store: JobStore, data_dir: str | os.PathLike):
-    """The image store that goes with ``store``: files under ``data_dir`` for SQLite,
-    the database (with a cache under ``data_dir``) for PostgreSQL."""
-    if store.backend.name == "postgresql":
-        return DatabaseImageStore(store, data_dir)
-    return ImageStore(data_dir)
+def open_image_store(store, data_dir: str | os.PathLike) -> ImageStore:
+    """The image store that goes with ``store`` (a JobStore or its Database): files
+    under ``data_dir`` for SQLite, the database (with a cache under ``data_dir``) for
+    PostgreSQL."""
+    db = _database(store)
+    if db.backend.name == "postgresql":
+        return DatabaseImageStore(db, data_dir)
+    return FileImageStore(data_dir)

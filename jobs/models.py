@@ -15,6 +15,7 @@ __all__ = [
     "Job",
     "JobNotFound",
     "JobStatus",
+    "QueueFull",
     "WorkerRecord",
     "FINISHED",
     "iso_utc",
@@ -49,6 +50,15 @@ class InvalidTransition(Exception):
 
 class InvalidCursor(ValueError):
     """A list cursor that this store did not hand out."""
+
+
+class QueueFull(Exception):
+    """``submit(max_queue=...)`` found ``depth`` jobs queued already (the API's 429)."""
+
+    def __init__(self, depth: int, max_queue: int):
+        super().__init__(f"the queue is full ({depth} jobs waiting, max_queue = {max_queue})")
+        self.depth = depth
+        self.max_queue = max_queue
 
 
 def iso_utc(value: datetime | None) -> str | None:

@@ -38,14 +38,9 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
-from jobs.images import (
-    DatabaseImageStore,
-    ImageStore,
-    NotOwned,
-    open_image_store,
-    parse_image_key,
-)
-from jobs.models import Claim, JobNotFound
+from jobs.housekeeping import sweep_images
+from jobs.images import ImageStore, NotOwned, open_image_store
+from jobs.models import Claim
 from jobs.store import JobStore
 from kernels.render import RenderCancelled, Renderer, RenderError
 from kernels.scene import SceneError, SceneLimits, parse_scene
@@ -362,45 +357,6 @@ class Worker:
             sweep_images(self.store, self.images, self.image_ttl_seconds)
         except Exception:  # housekeeping must not stop the worker
             log.exception("worker %s: image sweep failed", self.worker_id)
-
-
-def sweep_images(
-    store: JobStore,
-    images: ImageStore | DatabaseImageStore,
-    older_than_seconds: float,
-    *,
-    orphan_grace: float = 3600,
-) -> int:
-    """Expire finished images older than ``older_than_seconds`` and delete their
-    files; also delete files no job points at (an attempt that wrote its image and
-    then lost its lease) once they are ``orphan_grace`` seconds old. Returns how
-    many image directories were deleted."""
-    deleted = 0
-    for key in store.expire_images(older_than_seconds):
-        images.delete(key)
-        deleted += 1
-    cutoff = time.time() - orphan_grace
-    if isinstance(images, DatabaseImageStore):  # the same test, in one query
-        for key in images.orphans(cutoff):
-            images.delete(key)
-            deleted += 1
-        images.prune_cache()  # this host's copies of images deleted elsewhere
-        return deleted
-    for key in list(images.keys()):
-        job_id, _ = parse_image_key(key)
-        try:
-            job = store.get(job_id)
-        except JobNotFound:
-            job = None
-        if job is not None and job.image_key == key and not job.expired:
-            continue  # the job's image
-        # The grace covers a worker between writing its image and completing.
-        created = images.created(key)
-        if created is None or created > cutoff:
-            continue
-        images.delete(key)
-        deleted += 1
-    return deleted
 
 
 def run_worker_process(database_url: str, data_dir: str, **kw) -> None:

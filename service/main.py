@@ -12,9 +12,9 @@ from fastapi.openapi.utils import get_openapi
 from starlette.concurrency import run_in_threadpool
 
 import service
+from jobs.housekeeping import sweep_images
 from jobs.images import DatabaseImageStore, ImageStore, open_image_store
 from jobs.store import JobStore
-from jobs.worker import sweep_images
 from kernels.scene import Scene
 from service.api.deps import AuthDep
 from service.api.routes import health, jobs, metrics, workers

@@ -60,9 +60,9 @@ def data_dir(tmp_path):
 @pytest.fixture
 def images(data_dir):
     """Image files under data_dir (what a worker on SQLite uses)."""
-    from jobs.images import ImageStore
+    from jobs.images import FileImageStore
 
-    return ImageStore(data_dir)
+    return FileImageStore(data_dir)
 
 
 @pytest.fixture

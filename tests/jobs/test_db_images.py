@@ -8,10 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from jobs.images import DatabaseImageStore, ImageStore, NotOwned, open_image_store
+from jobs.housekeeping import sweep_images
+from jobs.images import DatabaseImageStore, FileImageStore, NotOwned, open_image_store
 from jobs.models import JobStatus
 from jobs.store import JobStore
-from jobs.worker import Worker, sweep_images
+from jobs.worker import Worker
 from kernels.image import read_image
 from tests.jobs.helpers import submit, tiny_scene
 
@@ -48,7 +49,7 @@ def test_put_stores_the_master_once_in_the_database(store, host_a, tmp_path):
     assert meta["brass:job_id"] == job_id and meta["brass:attempt"] == 1
     with pytest.raises(FileExistsError):
         host_a.put(job_id, attempt, gradient() * 0, {})
-    np.testing.assert_array_equal(read_image(host_a._master(key), "exr")[0], gradient())
+    np.testing.assert_array_equal(read_image(host_a.master(key), "exr")[0], gradient())
     assert not (tmp_path / "host-a" / "images").exists()  # nothing but the cache on disk
 
 
@@ -113,7 +114,7 @@ def test_bad_keys_are_refused(host_a, key):
 
 def test_open_image_store_follows_the_database(store, tmp_path):
     images = open_image_store(store, tmp_path)
-    expected = DatabaseImageStore if store.backend.name == "postgresql" else ImageStore
+    expected = DatabaseImageStore if store.backend.name == "postgresql" else FileImageStore
     assert type(images) is expected
 
 

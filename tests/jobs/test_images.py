@@ -1,4 +1,4 @@
-"""ImageStore: names made here, the EXR master written once, conversions cached."""
+"""FileImageStore: names made here, the EXR master written once, conversions cached."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from jobs.images import ImageStore, image_key, parse_image_key
+from jobs.images import FileImageStore, image_key, parse_image_key
 from kernels.image import read_image
 
 JOB = "0123456789abcdef0123456789abcdef"
@@ -119,4 +119,4 @@ def test_keys_lists_only_what_the_store_made(images, data_dir):
 
 def test_a_new_store_on_the_same_directory_sees_the_images(images, data_dir):
     key = images.put(JOB, 1, gradient(), {})
-    assert ImageStore(data_dir).get_bytes(key, "exr") == images.get_bytes(key, "exr")
+    assert FileImageStore(data_dir).get_bytes(key, "exr") == images.get_bytes(key, "exr")

@@ -7,6 +7,7 @@ import time
 from datetime import UTC
 
 import pytest
+import tenacity
 
 from jobs.models import (
     IdempotencyConflict,
@@ -95,30 +96,6 @@ def test_idempotency_same_key_other_body_conflicts(store):
     _, created = store.submit(b, output_format="png", idempotency_key="xyz", body_sha256=sha(b))
     assert created
     assert store.counts()["queued"] == 2
-
-
-def test_idempotency_key_race_is_settled_by_the_database(store_url, store):
-    """A second store that checked the key before the first inserted it still
-    returns the first's job: the unique constraint decides."""
-    scene = tiny_scene()
-    other = JobStore(store_url, migrate=False)
-    try:
-        original, calls = other._by_key, []
-
-        def miss_first_lookup(key):
-            calls.append(key)
-            return None if len(calls) == 1 else original(key)
-
-        other._by_key = miss_first_lookup
-        first, _ = store.submit(
-            scene, output_format="png", idempotency_key="k", body_sha256=sha(scene)
-        )
-        job, created = other.submit(
-            scene, output_format="png", idempotency_key="k", body_sha256=sha(scene)
-        )
-        assert not created and job.id == first.id
-    finally:
-        other.close()
 
 
 def test_submit_refuses_max_attempts_below_one(store):
@@ -583,7 +560,7 @@ def test_wait_for_work_wakes_on_submit_or_polls(store_url, store):
 def test_transient_errors_are_retried(store, monkeypatch):
     from sqlalchemy.exc import OperationalError
 
-    monkeypatch.setattr("jobs.store.RETRY_DELAYS", (0.01,))
+    store.db.retry_wait = tenacity.wait_fixed(0.01)
     calls = []
 
     def flaky(retrying):
@@ -593,29 +570,29 @@ def test_transient_errors_are_retried(store, monkeypatch):
                                    connection_invalidated=True)  # fmt: skip
         return "ok"
 
-    assert store._retrying(flaky) == "ok"
+    assert store.db.run(flaky) == "ok"
     assert calls == [False, True, True]
-    store.retry_seconds = 0.0  # no budget: the error is raised
+    store.db.retry_seconds = 0.0  # no budget: the error is raised
     calls.clear()
     with pytest.raises(OperationalError):
-        store._retrying(flaky)
+        store.db.run(flaky)
 
     def broken(_):  # not transient: raised at once
         raise OperationalError("SELECT 1", {}, Exception("syntax"))
 
     if store.backend.name == "sqlite":
         with pytest.raises(OperationalError):
-            store._retrying(broken)
+            store.db.run(broken)
 
 
 def test_a_retried_finish_whose_commit_went_through_reports_success(store, monkeypatch):
     """The connection drops after the commit: the retry finds its own outcome."""
     from sqlalchemy.exc import OperationalError
 
-    monkeypatch.setattr("jobs.store.RETRY_DELAYS", (0.01,))
+    store.db.retry_wait = tenacity.wait_fixed(0.01)
     job = submit(store)
     claim = store.claim("w", LEASE)
-    real, calls = store._finish_once, []
+    real, calls = store.leases._finish_once, []
 
     def commit_then_drop(*args):
         calls.append(1)
@@ -624,7 +601,7 @@ def test_a_retried_finish_whose_commit_went_through_reports_success(store, monke
             raise OperationalError("COMMIT", {}, Exception("lost"), connection_invalidated=True)
         return result
 
-    monkeypatch.setattr(store, "_finish_once", commit_then_drop)
+    monkeypatch.setattr(store.leases, "_finish_once", commit_then_drop)
     assert store.complete(job.id, claim.attempt, stats={}, image_key="k")
     assert len(calls) == 1  # the retry read the claims log instead of writing again
     assert store.get(job.id).status is JobStatus.SUCCEEDED
@@ -633,8 +610,8 @@ def test_a_retried_finish_whose_commit_went_through_reports_success(store, monke
 def test_a_retried_submit_whose_commit_went_through_keeps_one_job(store, monkeypatch):
     from sqlalchemy.exc import OperationalError
 
-    monkeypatch.setattr("jobs.store.RETRY_DELAYS", (0.01,))
-    real_write, calls = store._write, []
+    store.db.retry_wait = tenacity.wait_fixed(0.01)
+    real_write, calls = store.db.write, []
 
     @contextlib.contextmanager
     def commit_then_drop():
@@ -644,6 +621,6 @@ def test_a_retried_submit_whose_commit_went_through_keeps_one_job(store, monkeyp
         if len(calls) == 1:
             raise OperationalError("COMMIT", {}, Exception("lost"), connection_invalidated=True)
 
-    monkeypatch.setattr(store, "_write", commit_then_drop)
+    monkeypatch.setattr(store.db, "write", commit_then_drop)
     job = submit(store)
     assert store.counts()["queued"] == 1 and store.get(job.id) == job

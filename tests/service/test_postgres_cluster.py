@@ -75,7 +75,7 @@ def test_two_apis_three_workers_300_jobs_each_image_from_the_other_api(
     with JobStore(pg_schema_url, migrate=False) as store:
         claims = store.claims()
         counts = store.counts()
-        image_keys = sorted(store._all(sa.text("SELECT image_key FROM images")))
+        image_keys = sorted(store.db.all(sa.text("SELECT image_key FROM images")))
     assert counts == {"queued": 0, "running": 0, "succeeded": JOBS, "failed": 0, "cancelled": 0}
     assert Counter(c.job_id for c in claims) == dict.fromkeys(accepted, 1)
     assert all(c.outcome == "succeeded" and c.attempt == 1 for c in claims)

@@ -1,0 +1,216 @@
+"""The jobs themselves (the API side of the queue): submit, read, list, cancel,
+count.
+
+A submission is one write transaction that (under the backend's submit lock:
+SQLite's write lock, a PostgreSQL advisory lock) looks up the idempotency key, then
+checks the queue depth against ``max_queue``, then inserts: a replay of a known key
+is answered even when the queue is full, and no two submissions can both take the
+last place. The job id is chosen before the first try, so a retry after a lost
+commit finds the job instead of inserting a second one.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import contextlib
+import re
+import uuid
+
+import sqlalchemy as sa
+
+from jobs.db import Database
+from jobs.leases import end_claim
+from jobs.models import (
+    FINISHED,
+    IdempotencyConflict,
+    InvalidCursor,
+    InvalidTransition,
+    Job,
+    JobNotFound,
+    JobStatus,
+    QueueFull,
+)
+from jobs.registry import worker_done
+from jobs.rows import JOB_COLUMNS, get_job, job_from_row
+from jobs.schema import jobs as jobs_t
+
+__all__ = ["JobQueue", "decode_cursor", "encode_cursor"]
+
+_Q, _R = JobStatus.QUEUED.value, JobStatus.RUNNING.value
+# A cursor holds a seq: a positive BIGINT, so at most 19 digits and below 2**63.
+_SEQ = re.compile(r"[0-9]{1,19}")
+_MAX_SEQ = 2**63 - 1
+
+
+def encode_cursor(seq: int) -> str:
+    return base64.urlsafe_b64encode(f"j1:{seq}".encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> int:
+    """The seq in a cursor :func:`encode_cursor` made; :class:`InvalidCursor` for
+    anything else (including numbers no seq can have)."""
+    try:
+        text = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
+    except (ValueError, binascii.Error, UnicodeDecodeError):
+        text = ""
+    tag, _, seq = text.partition(":")
+    if tag != "j1" or not _SEQ.fullmatch(seq) or int(seq) > _MAX_SEQ:
+        raise InvalidCursor(
+            f"invalid cursor {cursor[:80]!r}: pass the 'next' of a previous page, or none"
+        )
+    return int(seq)
+
+
+def _replay(job: Job, body_sha256: str) -> Job:
+    if job.body_sha256 != body_sha256:
+        raise IdempotencyConflict(
+            f"Idempotency-Key {job.idempotency_key!r} was used for another request body "
+            f"(job {job.id})"
+        )
+    return job
+
+
+_QUEUED = sa.select(sa.func.count()).select_from(jobs_t).where(jobs_t.c.status == _Q)
+
+
+class JobQueue:
+    def __init__(self, db: Database):
+        self.db = db
+
+    def submit(
+        self,
+        scene: dict,
+        *,
+        output_format: str,
+        priority: int = 0,
+        idempotency_key: str | None = None,
+        body_sha256: str,
+        max_attempts: int = 3,
+        max_queue: int | None = None,
+    ) -> tuple[Job, bool]:
+        """Queue a job; ``(job, created)``. With an ``idempotency_key`` already used:
+        the same ``body_sha256`` returns that job (``created`` False), another one
+        raises :class:`IdempotencyConflict`. With ``max_queue``: :class:`QueueFull`
+        when that many jobs are queued already (checked after the key)."""
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
+        job_id = uuid.uuid4().hex
+        row = {
+            "id": job_id,
+            "status": _Q,
+            "priority": int(priority),
+            "attempts": 0,
+            "releases": 0,
+            "max_attempts": int(max_attempts),
+            "progress": 0.0,
+            "scene": scene,
+            "output_format": output_format,
+            "idempotency_key": idempotency_key,
+            "body_sha256": body_sha256,
+            "expired": False,
+        }
+
+        def insert(retrying: bool) -> tuple[Job, bool]:
+            if retrying:
+                with contextlib.suppress(JobNotFound), self.db.read() as conn:
+                    return get_job(conn, job_id), True
+            with self.db.write() as conn:
+                self.db.backend.submit_lock(conn)
+                if idempotency_key is not None:
+                    existing = conn.execute(
+                        sa.select(*JOB_COLUMNS).where(jobs_t.c.idempotency_key == idempotency_key)
+                    ).first()
+                    if existing is not None:
+                        return _replay(job_from_row(existing), body_sha256), False
+                if (
+                    max_queue is not None
+                    and (depth := conn.execute(_QUEUED).scalar_one()) >= max_queue
+                ):
+                    raise QueueFull(depth, max_queue)
+                conn.execute(jobs_t.insert().values({**row, "created_at": self.db.now(conn)}))
+                self.db.backend.notify_submitted(conn)
+                return get_job(conn, job_id), True
+
+        return self.db.run(insert)
+
+    def get(self, job_id: str) -> Job:
+        def read(_):
+            with self.db.read() as conn:
+                return get_job(conn, job_id)
+
+        return self.db.run(read)
+
+    def list(
+        self,
+        *,
+        status: JobStatus | None = None,
+        limit: int = 50,
+        cursor: str | None = None,
+        include_scene: bool = True,
+    ) -> tuple[list[Job], str | None]:
+        """Newest first; ``(jobs, next_cursor)``, the cursor None on the last page.
+
+        The cursor is opaque (base64url of the position after the page's last job);
+        a bad one raises :class:`InvalidCursor` (a ``ValueError``). With
+        ``include_scene=False`` the scenes are not loaded and ``Job.scene`` is ``{}``.
+        """
+        if limit < 1:
+            raise ValueError(f"limit must be >= 1, got {limit}")
+        cols = [jobs_t.c.seq, *JOB_COLUMNS]
+        if not include_scene:
+            cols = [c for c in cols if c.name != "scene"]
+        stmt = sa.select(*cols).order_by(jobs_t.c.seq.desc()).limit(limit + 1)
+        if status is not None:
+            stmt = stmt.where(jobs_t.c.status == JobStatus(status).value)
+        if cursor is not None:
+            stmt = stmt.where(jobs_t.c.seq < decode_cursor(cursor))
+        rows = self.db.all(stmt)
+        page = rows[:limit]
+        next_cursor = encode_cursor(page[-1].seq) if len(rows) > limit else None
+        return [job_from_row(r) for r in page], next_cursor
+
+    def cancel(self, job_id: str) -> Job:
+        """queued or running -> cancelled (a running job's worker stops at its next
+        tile: its heartbeat and ownership checks fail). Finished jobs raise
+        :class:`InvalidTransition`."""
+        return self.db.run(lambda retrying: self._cancel(job_id, retrying))
+
+    def _cancel(self, job_id: str, retrying: bool) -> Job:
+        with self.db.write() as conn:
+            # FOR UPDATE (waiting, not skipping): a worker completing the job at the
+            # same moment either commits first (then this is refused) or waits.
+            row = conn.execute(
+                sa.select(jobs_t.c.status, jobs_t.c.attempts)
+                .where(jobs_t.c.id == job_id)
+                .with_for_update()
+            ).first()
+            if row is None:
+                raise JobNotFound(job_id)
+            if retrying and row.status == JobStatus.CANCELLED.value:
+                return get_job(conn, job_id)  # our first try did commit
+            if JobStatus(row.status) in FINISHED:
+                raise InvalidTransition(
+                    f"job {job_id} is {row.status}; only queued or running jobs can be cancelled"
+                )
+            now = self.db.now(conn)
+            conn.execute(
+                jobs_t.update()
+                .where(jobs_t.c.id == job_id)
+                .values(status=JobStatus.CANCELLED.value, finished_at=now, lease_expires_at=None)
+            )
+            if row.status == _R:
+                end_claim(conn, job_id, row.attempts, "cancelled", now)
+                worker_done(conn, job_id, row.attempts, succeeded=False)
+            return get_job(conn, job_id)
+
+    def queue_depth(self) -> int:
+        return self.db.all(_QUEUED)[0][0]
+
+    def counts(self) -> dict[str, int]:
+        """Jobs by state, every state present (0 where none)."""
+        out = {s.value: 0 for s in JobStatus}
+        stmt = sa.select(jobs_t.c.status, sa.func.count()).group_by(jobs_t.c.status)
+        for status, n in self.db.all(stmt):
+            out[status] = n
+        return out
