@@ -33,7 +33,7 @@ from sqlalchemy.engine import Connection
 from jobs.db import Database
 from jobs.models import Claim, ClaimRecord, JobStatus
 from jobs.registry import alive, claim_worker, mark_lost, worker_done
-from jobs.rows import JOB_COLUMNS, job_from_row
+from jobs.rows import JOB_COLUMNS, job_from_row, record
 from jobs.schema import claims as claims_t
 from jobs.schema import jobs as jobs_t
 from jobs.schema import workers as workers_t
@@ -262,17 +262,7 @@ class Leases:
         stmt = sa.select(claims_t).order_by(claims_t.c.id)
         if job_id is not None:
             stmt = stmt.where(claims_t.c.job_id == job_id)
-        return [
-            ClaimRecord(
-                job_id=r.job_id,
-                attempt=r.attempt,
-                worker_id=r.worker_id,
-                claimed_at=r.claimed_at,
-                ended_at=r.ended_at,
-                outcome=r.outcome,
-            )
-            for r in self.db.all(stmt)
-        ]
+        return [record(ClaimRecord, r) for r in self.db.all(stmt)]
 
 
 def _expired_values(r, now: datetime) -> dict:

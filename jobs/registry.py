@@ -20,6 +20,7 @@ from sqlalchemy.engine import Connection
 
 from jobs.db import Database
 from jobs.models import WorkerRecord
+from jobs.rows import record
 from jobs.schema import claims as claims_t
 from jobs.schema import workers as workers_t
 
@@ -179,15 +180,6 @@ def _workers_query(state: str | None, limit: int, now: datetime) -> sa.Select:
 
 
 def _worker_record(r, now: datetime) -> WorkerRecord:
-    silent = r.state == "active" and r.lease_expires_at < now
-    return WorkerRecord(
-        id=r.id,
-        host=r.host,
-        pid=r.pid,
-        device=r.device,
-        started_at=r.started_at,
-        last_heartbeat=r.last_heartbeat,
-        current_job=None if silent else r.current_job,
-        jobs_done=r.jobs_done,
-        state="lost" if silent else r.state,
-    )
+    if r.state == "active" and r.lease_expires_at < now:  # silent: lost, not yet reaped
+        return record(WorkerRecord, r, current_job=None, state="lost")
+    return record(WorkerRecord, r)

@@ -2,38 +2,34 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
 from jobs.models import Job, JobNotFound, JobStatus
 from jobs.schema import jobs as jobs_t
 
-__all__ = ["JOB_COLUMNS", "get_job", "job_from_row"]
+__all__ = ["JOB_COLUMNS", "get_job", "job_from_row", "record"]
 
 JOB_COLUMNS = [c for c in jobs_t.c if c.name not in ("seq", "releases", "lease_expires_at")]
 """What a :class:`Job` is made of (the rest is the queue's bookkeeping)."""
 
 
+def record(cls, row, **overrides):
+    """A ``cls`` dataclass from the row's columns of the same names, then ``overrides``."""
+    m = row._mapping
+    values = {f.name: m[f.name] for f in dataclasses.fields(cls) if f.name in m}
+    return cls(**{**values, **overrides})
+
+
 def job_from_row(row) -> Job:
     m = row._mapping
-    return Job(
-        id=m["id"],
+    return record(
+        Job,
+        row,
         status=JobStatus(m["status"]),
-        priority=m["priority"],
-        created_at=m["created_at"],
-        started_at=m["started_at"],
-        finished_at=m["finished_at"],
-        attempts=m["attempts"],
-        max_attempts=m["max_attempts"],
-        progress=m["progress"],
-        error=m["error"],
-        stats=m["stats"],
-        scene=m.get("scene", {}),
-        output_format=m["output_format"],
-        idempotency_key=m["idempotency_key"],
-        body_sha256=m["body_sha256"],
-        worker_id=m["worker_id"],
-        image_key=m["image_key"],
+        scene=m.get("scene", {}),  # not loaded by list(include_scene=False)
         expired=bool(m["expired"]),
     )
 
