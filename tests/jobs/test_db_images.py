@@ -1,5 +1,6 @@
-"""DatabaseImageStore (images in the job store's database, as on PostgreSQL): the
-same contract as the file store, on every backend, plus fencing and per-host caches."""
+"""DatabaseImageStore (images in the job store's database, as on PostgreSQL), on
+every backend: what only it does (fencing, per-host caches). The contract both
+image stores keep is ``test_image_stores.py``."""
 
 from __future__ import annotations
 
@@ -101,15 +102,6 @@ def test_delete_everywhere_and_prune_other_hosts_caches(store, host_a, host_b):
         host_b.get_bytes(key, "jpg")
     host_a.delete(key)  # twice is fine
     assert host_b.prune_cache() == 0
-
-
-@pytest.mark.parametrize("key", ["", "x", "../etc", "0123456789abcdef0123456789abcdef-0"])
-def test_bad_keys_are_refused(host_a, key):
-    for call in (lambda: host_a.get_bytes(key, "png"), lambda: host_a.delete(key)):
-        with pytest.raises(ValueError):
-            call()
-    with pytest.raises(ValueError):
-        host_a.get_bytes("0123456789abcdef0123456789abcdef-1", "gif")
 
 
 def test_open_image_store_follows_the_database(store, tmp_path):

@@ -1,4 +1,5 @@
-"""FileImageStore: names made here, the EXR master written once, conversions cached."""
+"""FileImageStore: names made here, the files' layout, conversions cached (the
+contract both image stores keep is ``test_image_stores.py``)."""
 
 from __future__ import annotations
 
@@ -89,24 +90,6 @@ def test_png_conversion_quantises_and_keeps_metadata(images):
     pixels, meta = read_image(images.get_bytes(key, "png"), "png")
     np.testing.assert_allclose(pixels[..., 2], 1.0)  # 1.5 clamped
     assert meta["brass:job_id"] == JOB
-
-
-def test_unknown_format(images):
-    key = images.put(JOB, 1, gradient(), {})
-    with pytest.raises(ValueError):
-        images.get_bytes(key, "gif")
-
-
-def test_delete_then_gone(images):
-    key = images.put(JOB, 1, gradient(), {})
-    images.get_bytes(key, "png")
-    images.delete(key)
-    assert not images.exists(key)
-    for fmt in ("png", "exr", "jpg"):
-        with pytest.raises(FileNotFoundError):
-            images.get_bytes(key, fmt)
-    images.delete(key)  # twice is fine
-    assert list(images.keys()) == []
 
 
 def test_keys_lists_only_what_the_store_made(images, data_dir):
