@@ -1,5 +1,6 @@
-"""DatabaseImageStore (images in the job store's database, as on PostgreSQL): the
-same contract as the file store, on every backend, plus fencing and per-host caches."""
+"""DatabaseImageStore (images in the job store's database, as on PostgreSQL), on
+every backend: what only it does (fencing, per-host caches). The contract both
+image stores keep is ``test_image_stores.py``."""
 
 from __future__ import annotations
 
@@ -8,10 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from jobs.images import DatabaseImageStore, ImageStore, NotOwned, open_image_store
+from jobs.housekeeping import sweep_images
+from jobs.images import DatabaseImageStore, FileImageStore, NotOwned, open_image_store
 from jobs.models import JobStatus
 from jobs.store import JobStore
-from jobs.worker import Worker, sweep_images
+from jobs.worker import Worker
 from kernels.image import read_image
 from tests.jobs.helpers import submit, tiny_scene
 
@@ -48,7 +50,7 @@ def test_put_stores_the_master_once_in_the_database(store, host_a, tmp_path):
     assert meta["brass:job_id"] == job_id and meta["brass:attempt"] == 1
     with pytest.raises(FileExistsError):
         host_a.put(job_id, attempt, gradient() * 0, {})
-    np.testing.assert_array_equal(read_image(host_a._master(key), "exr")[0], gradient())
+    np.testing.assert_array_equal(read_image(host_a.master(key), "exr")[0], gradient())
     assert not (tmp_path / "host-a" / "images").exists()  # nothing but the cache on disk
 
 
@@ -102,18 +104,9 @@ def test_delete_everywhere_and_prune_other_hosts_caches(store, host_a, host_b):
     assert host_b.prune_cache() == 0
 
 
-@pytest.mark.parametrize("key", ["", "x", "../etc", "0123456789abcdef0123456789abcdef-0"])
-def test_bad_keys_are_refused(host_a, key):
-    for call in (lambda: host_a.get_bytes(key, "png"), lambda: host_a.delete(key)):
-        with pytest.raises(ValueError):
-            call()
-    with pytest.raises(ValueError):
-        host_a.get_bytes("0123456789abcdef0123456789abcdef-1", "gif")
-
-
 def test_open_image_store_follows_the_database(store, tmp_path):
     images = open_image_store(store, tmp_path)
-    expected = DatabaseImageStore if store.backend.name == "postgresql" else ImageStore
+    expected = DatabaseImageStore if store.backend.name == "postgresql" else FileImageStore
     assert type(images) is expected
 
 

@@ -1,4 +1,5 @@
-"""ImageStore: names made here, the EXR master written once, conversions cached."""
+"""FileImageStore: names made here, the files' layout, conversions cached (the
+contract both image stores keep is ``test_image_stores.py``)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from jobs.images import ImageStore, image_key, parse_image_key
+from jobs.images import FileImageStore, image_key, parse_image_key
 from kernels.image import read_image
 
 JOB = "0123456789abcdef0123456789abcdef"
@@ -91,24 +92,6 @@ def test_png_conversion_quantises_and_keeps_metadata(images):
     assert meta["brass:job_id"] == JOB
 
 
-def test_unknown_format(images):
-    key = images.put(JOB, 1, gradient(), {})
-    with pytest.raises(ValueError):
-        images.get_bytes(key, "gif")
-
-
-def test_delete_then_gone(images):
-    key = images.put(JOB, 1, gradient(), {})
-    images.get_bytes(key, "png")
-    images.delete(key)
-    assert not images.exists(key)
-    for fmt in ("png", "exr", "jpg"):
-        with pytest.raises(FileNotFoundError):
-            images.get_bytes(key, fmt)
-    images.delete(key)  # twice is fine
-    assert list(images.keys()) == []
-
-
 def test_keys_lists_only_what_the_store_made(images, data_dir):
     a = images.put(JOB, 1, gradient(), {})
     b = images.put("f" * 32, 4, gradient(), {})
@@ -119,4 +102,4 @@ def test_keys_lists_only_what_the_store_made(images, data_dir):
 
 def test_a_new_store_on_the_same_directory_sees_the_images(images, data_dir):
     key = images.put(JOB, 1, gradient(), {})
-    assert ImageStore(data_dir).get_bytes(key, "exr") == images.get_bytes(key, "exr")
+    assert FileImageStore(data_dir).get_bytes(key, "exr") == images.get_bytes(key, "exr")
