@@ -492,6 +492,8 @@ def _decode(data: bytes | str) -> Any:
         return json.loads(data, parse_constant=_refuse_constant)
     except ValueError as exc:  # json.JSONDecodeError is a ValueError
         raise SceneError([FieldError("", f"the body is not valid JSON: {exc}")]) from None
+    except RecursionError:  # nested deeper than the interpreter's stack: no scene is
+        raise SceneError([FieldError("", "the JSON nests arrays or objects too deeply")]) from None
 
 
 _SCENE = TypeAdapter(Scene)
