@@ -180,14 +180,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
         signal.signal(sig, _on_signal)
 
     from service.main import create_app
+    from service.server import uvicorn_config
 
     app = create_app(settings)  # opens (and migrates) the store before any worker starts
     pool = WorkerPool(settings, settings.workers)
     server = uvicorn.Server(
-        uvicorn.Config(
+        uvicorn_config(
             app,
-            host=settings.host,
-            port=settings.port,
+            settings,
             log_level=args.log_level,
             timeout_graceful_shutdown=10,
             access_log=args.access_log,

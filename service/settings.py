@@ -14,12 +14,12 @@ from functools import cached_property
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, SecretStr
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from kernels.scene import SceneLimits
 
-__all__ = ["Settings", "is_loopback"]
+__all__ = ["Settings", "is_loopback", "token_weakness"]
 
 MiB = 1 << 20
 
@@ -118,6 +118,41 @@ class Settings(BaseSettings):
     # --- the client commands (brass submit / brass jobs)
     server: str = Field("http://127.0.0.1:8000", description="API base URL the client talks to")
 
+    # --- hardening: Host check, ops endpoints, connection limits (service/guards.py,
+    # service/server.py; docs/service.md "Limits", "Auth", "Hosts")
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Host header names accepted besides localhost, 127.0.0.1, ::1 and the "
+        "bind host (comma-separated; '*.example.org' matches subdomains; '*' any)",
+    )
+    open_ops: bool | None = Field(
+        None,
+        description="serve /metrics, /docs, /openapi.json and /healthz details without the "
+        "token; default: yes on a loopback bind, no beyond",
+    )
+    max_connections: Annotated[int, Field(ge=1)] = Field(
+        512, description="open connections and requests beyond which uvicorn answers 503"
+    )
+    keep_alive_seconds: Annotated[int, Field(ge=1)] = Field(
+        5, description="an idle keep-alive connection is closed after this long"
+    )
+    header_timeout_seconds: Annotated[float, Field(gt=0)] = Field(
+        10.0, description="a connection whose request line and headers take longer is closed"
+    )
+    body_timeout_seconds: Annotated[float, Field(gt=0)] = Field(
+        60.0, description="a request body that takes longer to arrive is refused (408)"
+    )
+    max_header_bytes: Annotated[int, Field(ge=1024)] = Field(
+        16384, description="request line and headers beyond this size are refused (400)"
+    )
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value):
+        if isinstance(value, str):
+            return [h.strip() for h in value.split(",") if h.strip()]
+        return value
+
     @cached_property
     def database(self) -> str:
         """The job store's URL: ``database_url`` or a SQLite file in the data directory."""
@@ -139,8 +174,17 @@ class Settings(BaseSettings):
         return self.token.get_secret_value() if self.token else None
 
     def check_bind(self) -> None:
-        """Refuse to listen beyond loopback without a token (unless told to)."""
-        if self.token_value or self.insecure_bind or is_loopback(self.host):
+        """Refuse to listen beyond loopback without a token (unless told to) or with a
+        guessable one."""
+        if is_loopback(self.host):
+            return
+        if self.token_value:
+            if weakness := token_weakness(self.token_value):
+                raise ValueError(
+                    f"BRASS_TOKEN (--token) is too weak for a non-loopback bind: {weakness}"
+                )
+            return
+        if self.insecure_bind:
             return
         raise ValueError(
             f"refusing to bind to {self.host!r} without an API token: set BRASS_TOKEN "
@@ -155,3 +199,29 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+# At least 32 random bytes: 64 hex digits (4 bits each) or 43 base64 characters (6 bits).
+_HEX = frozenset("0123456789abcdefABCDEF")
+_BASE64 = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_+/=")
+MAKE_TOKEN = 'python3 -c "import secrets; print(secrets.token_urlsafe(32))"'
+
+
+def token_weakness(token: str) -> str | None:
+    """Why ``token`` is not worth 32 random bytes, or None. The rule: 64 or more hex
+    digits, or 43 or more base64 (or url-safe base64) characters, at least 10 of them
+    different (which any random token has; "aaaa…" has not)."""
+    chars = set(token)
+    needed = 64 if chars <= _HEX else 43
+    if not chars <= _BASE64:
+        problem = "it has characters other than base64 (A-Z a-z 0-9 - _ + / =)"
+    elif len(token) < needed:
+        problem = f"it has {len(token)} characters, fewer than {needed}"
+    elif len(chars) < 10:
+        problem = f"it repeats {len(chars)} different characters"
+    else:
+        return None
+    return (
+        f"{problem}; use 32 random bytes: 64 or more hex digits or 43 or more base64 "
+        f"characters, e.g. from {MAKE_TOKEN}"
+    )

@@ -190,7 +190,7 @@ def test_body_too_large_streamed(make_api):
     scope = {
         "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
         "scheme": "http", "path": "/v1/jobs", "raw_path": b"/v1/jobs", "query_string": b"",
-        "root_path": "", "headers": [(b"content-type", b"application/json"), (b"host", b"t")],
+        "root_path": "", "headers": [(b"content-type", b"application/json"), (b"host", b"localhost")],
         "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80),
     }  # fmt: skip
     asyncio.run(app(scope, receive, send))
@@ -324,7 +324,9 @@ def test_bind_needs_token_beyond_loopback():
     Settings(host="127.0.0.1").check_bind()
     with pytest.raises(ValueError, match="without an API token"):
         Settings(host="0.0.0.0").check_bind()
-    Settings(host="0.0.0.0", token="t").check_bind()
+    with pytest.raises(ValueError, match="BRASS_TOKEN.*too weak.*43"):
+        Settings(host="0.0.0.0", token="t").check_bind()
+    Settings(host="0.0.0.0", token="x" * 10 + "0123456789" * 4).check_bind()
     Settings(host="0.0.0.0", insecure_bind=True).check_bind()
 
 
