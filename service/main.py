@@ -16,6 +16,7 @@ from jobs.images import DatabaseImageStore, ImageStore, open_image_store
 from jobs.store import JobStore
 from jobs.worker import sweep_images
 from kernels.scene import Scene
+from service import guards
 from service.api.deps import AuthDep
 from service.api.routes import health, jobs, metrics, workers
 from service.metrics import RenderTotals
@@ -102,6 +103,7 @@ def create_app(
     app.state.render_totals = RenderTotals()
 
     install_handlers(app)
+    guards.install(app, settings)
     v1 = APIRouter(prefix="/v1", dependencies=[AuthDep])
     v1.include_router(jobs.router)
     v1.include_router(workers.router)

@@ -10,6 +10,7 @@ docs/service.md; errors that need no more than their HTTP status use ``about:bla
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Mapping
 from http import HTTPStatus
 from typing import Any
@@ -18,10 +19,19 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from kernels.scene import FieldError, SceneError
 
-__all__ = ["PROBLEM_JSON", "Problem", "install_handlers", "problem_response", "problem_type"]
+__all__ = [
+    "PROBLEM_JSON",
+    "Problem",
+    "allowed_methods",
+    "install_handlers",
+    "problem_response",
+    "problem_type",
+    "scrub_paths",
+]
 
 PROBLEM_JSON = "application/problem+json"
 _TYPE_PREFIX = "tag:brass.render,2026:problems/"
@@ -103,6 +113,30 @@ def _request_validation_problem(exc: RequestValidationError) -> Problem:
     )
 
 
+# An absolute path of two or more parts, not inside a word or a relative path.
+_ABSOLUTE_PATH = re.compile(r"(?<![\w/.~-])(?:/[^\s/'\"`:;,()<>\[\]{}]+){2,}")
+
+
+def scrub_paths(text: str) -> str:
+    """``text`` with each absolute path cut to its last part ("/srv/brass/x.exr" ->
+    "…/x.exr"): errors sent to clients keep the file's name, not the server's layout
+    (the server log keeps the whole text)."""
+    return _ABSOLUTE_PATH.sub(lambda m: "…/" + m.group().rsplit("/", 1)[1], text)
+
+
+def allowed_methods(request: Request) -> str:
+    """The ``Allow`` header for ``request``'s path: every method of every route that
+    matches it (Starlette names only the first matching route's), HEAD with GET."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches(request.scope)
+        if match is not Match.NONE:
+            methods |= getattr(route, "methods", None) or set()
+    if "GET" in methods:
+        methods.add("HEAD")
+    return ", ".join(sorted(methods))
+
+
 def install_handlers(app: FastAPI) -> None:
     """Answer every error, FastAPI's own included, with problem+json."""
 
@@ -123,7 +157,11 @@ def install_handlers(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no such resource: {request.url.path}"
-        problem = Problem(exc.status_code, detail, headers=getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            headers["Allow"] = allowed_methods(request)
+            detail = f"{request.method} is not allowed on {request.url.path}; allowed: {headers['Allow']}"
+        problem = Problem(exc.status_code, detail, headers=headers)
         return problem_response(problem, request.url.path)
 
     @app.exception_handler(Exception)

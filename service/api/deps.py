@@ -13,7 +13,7 @@ from jobs.store import JobStore
 from service.problems import Problem
 from service.settings import Settings
 
-__all__ = ["AuthDep", "ImagesDep", "SettingsDep", "StoreDep", "require_token"]
+__all__ = ["AuthDep", "ImagesDep", "SettingsDep", "StoreDep", "require_token", "token_matches"]
 
 
 def get_settings(request: Request) -> Settings:
@@ -38,6 +38,20 @@ _bearer = HTTPBearer(
 )
 
 
+def _same(given: str, expected: str) -> bool:
+    return secrets.compare_digest(given.encode(), expected.encode())
+
+
+def token_matches(settings: Settings, authorization: str | None) -> bool:
+    """Whether an ``Authorization`` header value carries the server's token (always
+    true without one). For the middleware, which runs outside FastAPI's dependencies."""
+    expected = settings.token_value
+    if expected is None:
+        return True
+    scheme, _, given = (authorization or "").partition(" ")
+    return scheme.lower() == "bearer" and _same(given.strip(), expected)
+
+
 def require_token(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
@@ -48,7 +62,7 @@ def require_token(
         return
     if credentials is None:
         detail = "this server needs an API token: send 'Authorization: Bearer <token>'"
-    elif not secrets.compare_digest(credentials.credentials.encode(), expected.encode()):
+    elif not _same(credentials.credentials, expected):
         detail = "the bearer token is not valid for this server"
     else:
         return

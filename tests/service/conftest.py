@@ -358,7 +358,7 @@ def make_api(tmp_path, monkeypatch) -> Iterator[Callable[..., object]]:
     def make(**settings):
         data = tmp_path / f"api{len(clients)}"
         app = create_app(Settings(data_dir=data, **settings))
-        client = TestClient(app)
+        client = TestClient(app, base_url="http://localhost")  # a Host the app serves
         client.__enter__()
         clients.append(client)
         return client
