@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import hashlib
-from typing import Annotated, Literal
+import json
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Path, Query, Request
 from fastapi.responses import JSONResponse, Response
@@ -17,17 +18,16 @@ from jobs.models import (
     JobNotFound,
     JobStatus,
 )
-from kernels.image import FORMATS
+from kernels.image import FORMATS, normalize_format
 from kernels.scene import FieldError, parse_scene
 from service.api.deps import ImagesDep, SettingsDep, StoreDep
-from service.problems import Problem
+from service.problems import Problem, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
 
 __all__ = ["read_body", "router"]
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
-ImageFormatName = Literal["png", "exr", "tiff", "jpg"]
 JobId = Annotated[str, Path(description="the job's id")]
 MAX_PRIORITY = 1_000_000
 
@@ -74,8 +74,43 @@ async def read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
+def _public(job: Job) -> dict:
+    """The job as the API shows it: its error without the server's paths."""
+    out = job.to_api()
+    if out.get("error"):
+        out["error"] = scrub_paths(out["error"])
+    return out
+
+
 def _job_response(job: Job, status_code: int = 200, headers: dict | None = None) -> JSONResponse:
-    return JSONResponse(job.to_api(), status_code=status_code, headers=headers)
+    return JSONResponse(_public(job), status_code=status_code, headers=headers)
+
+
+def request_fingerprint(body: bytes, *, priority: int) -> str:
+    """What an Idempotency-Key is compared on: the body and the query parameters, by
+    value (``?priority=05`` is ``?priority=5``). With every parameter at its default it
+    is the body's SHA-256 alone, as for jobs stored before parameters counted."""
+    params = {"priority": priority} if priority != 0 else {}
+    digest = hashlib.sha256()
+    if params:
+        digest.update(json.dumps(params, sort_keys=True).encode() + b"\n")
+    digest.update(body)
+    return digest.hexdigest()
+
+
+def _image_format(name: str | None) -> str | None:
+    if name is None:
+        return None
+    try:
+        return normalize_format(name)
+    except ValueError as exc:
+        raise Problem(
+            422,
+            f"format: {exc}",
+            type="invalid-request",
+            title="Invalid request parameters",
+            errors=[FieldError("query.format", str(exc))],
+        ) from None
 
 
 def _not_found(job_id: str) -> Problem:
@@ -143,14 +178,15 @@ async def submit_job(
                 output_format=scene.output.format,
                 priority=priority,
                 idempotency_key=idempotency_key,
-                body_sha256=hashlib.sha256(body).hexdigest(),
+                body_sha256=request_fingerprint(body, priority=priority),
                 max_attempts=settings.max_attempts,
             )
         )
     except IdempotencyConflict:
         raise Problem(
             422,
-            "this Idempotency-Key was already used with a different request body",
+            "this Idempotency-Key was already used with a different request body or "
+            "query parameters (priority)",
             type="idempotency-key-reused",
             title="Idempotency-Key reused",
         ) from None
@@ -177,7 +213,7 @@ def list_jobs(
             title="Invalid request parameters",
             errors=[FieldError("query.cursor", str(exc) or "not a cursor this server handed out")],
         ) from None
-    return JSONResponse({"jobs": [j.to_api() for j in jobs], "next": next_cursor})
+    return JSONResponse({"jobs": [_public(j) for j in jobs], "next": next_cursor})
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=problem_responses(401, 404))
@@ -202,14 +238,20 @@ def get_image(
     store: StoreDep,
     images: ImagesDep,
     format: Annotated[
-        ImageFormatName | None,
-        Query(description="converted on demand; default: the scene's output.format"),
+        str | None,
+        Query(
+            description="png, exr, tiff or jpg (also tif, jpeg, openexr), converted on "
+            "demand; default: the scene's output.format",
+            examples=["png"],
+            max_length=16,
+        ),
     ] = None,
 ):
     """The rendered image (409 until the job has succeeded, 410 once expired)."""
+    asked = _image_format(format)
     job = _get(store, job_id)
     if job.finished and job.status is not JobStatus.SUCCEEDED:
-        reason = f": {job.error}" if job.error else ""
+        reason = f": {scrub_paths(job.error)}" if job.error else ""
         raise Problem(
             409,
             f"job {job.id} ended {job.status.value}{reason}; it has no image",
@@ -231,7 +273,7 @@ def get_image(
     )
     if job.expired or not job.image_key:
         raise expired
-    fmt = format or job.output_format
+    fmt = asked or job.output_format
     try:
         data = images.get_bytes(job.image_key, fmt)
     except FileNotFoundError:
