@@ -124,14 +124,20 @@ def scrub_paths(text: str) -> str:
     return _ABSOLUTE_PATH.sub(lambda m: "…/" + m.group().rsplit("/", 1)[1], text)
 
 
+_METHODS = ("DELETE", "GET", "PATCH", "POST", "PUT")
+
+
 def allowed_methods(request: Request) -> str:
-    """The ``Allow`` header for ``request``'s path: every method of every route that
-    matches it (Starlette names only the first matching route's), HEAD with GET."""
-    methods: set[str] = set()
-    for route in request.app.router.routes:
-        match, _ = route.matches(request.scope)
-        if match is not Match.NONE:
-            methods |= getattr(route, "methods", None) or set()
+    """The ``Allow`` header for ``request``'s path: each method some route answers
+    there fully (Starlette names only the first matching route's), HEAD with GET.
+    Asked of the routes per method, as included routers are not flattened."""
+    scope = {k: v for k, v in request.scope.items() if k not in ("route", "endpoint")}
+    routes = request.app.router.routes
+    methods = {
+        m
+        for m in _METHODS
+        if any(r.matches({**scope, "method": m})[0] is Match.FULL for r in routes)
+    }
     if "GET" in methods:
         methods.add("HEAD")
     return ", ".join(sorted(methods))

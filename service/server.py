@@ -23,13 +23,34 @@ from service.settings import Settings
 __all__ = ["BrassH11Protocol", "uvicorn_config"]
 
 
-def _protocol_class(header_timeout: float, max_header_bytes: int) -> type[H11Protocol]:
+def _protocol_class(settings: Settings) -> type[H11Protocol]:
     """:class:`BrassH11Protocol` bound to the settings (uvicorn instantiates it itself)."""
     return type(
         "BrassH11Protocol",
         (BrassH11Protocol,),
-        {"header_timeout": header_timeout, "max_header_bytes": max_header_bytes},
+        {
+            "header_timeout": settings.header_timeout_seconds,
+            "max_header_bytes": settings.max_header_bytes,
+            "max_connections": settings.max_connections,
+        },
     )
+
+
+def _raw_problem(status: int, title: str, detail: str, extra: list[tuple[bytes, bytes]]) -> bytes:
+    """A whole HTTP/1.1 problem+json response that closes the connection, as bytes:
+    for answers given outside h11's framing (the connection closes right after)."""
+    body = json.dumps(
+        {"type": "about:blank", "title": title, "status": status, "detail": detail}
+    ).encode()
+    headers = [
+        (b"content-type", PROBLEM_JSON.encode()),
+        (b"content-length", str(len(body)).encode()),
+        (b"connection", b"close"),
+        *extra,
+    ]
+    head = f"HTTP/1.1 {status} {title}\r\n".encode()
+    head += b"".join(k + b": " + v + b"\r\n" for k, v in headers)
+    return head + b"\r\n" + body
 
 
 class BrassH11Protocol(H11Protocol):
@@ -42,13 +63,41 @@ class BrassH11Protocol(H11Protocol):
 
     header_timeout: float = 10.0
     max_header_bytes: int = 16384
+    max_connections: int = 512
     _header_deadline: asyncio.TimerHandle | None = None
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
+        if len(self.connections) > self.max_connections:
+            # Refused at once, before it can hold a slot (uvicorn's own limit answers
+            # text/plain, and only once a request has arrived).
+            detail = (
+                f"the server has {self.max_connections} connections open "
+                "(max_connections); try again shortly"
+            )
+            self.connections.discard(self)  # refused: it holds no slot while it lingers
+            extra = [(b"retry-after", b"1")]
+            self._answer_and_close(_raw_problem(503, "Service Unavailable", detail, extra))
+            return
         self._arm_header_deadline()
 
+    _answered = False
+    LINGER_SECONDS = 1.0
+
+    def _answer_and_close(self, response: bytes) -> None:
+        """Send ``response`` and close, reading (and dropping) what the client still
+        sends for a moment first: closing with its request unread would reset the
+        connection, and the client might lose the answer."""
+        self._answered = True
+        self._disarm_header_deadline()
+        self.transport.write(response)
+        if self.transport.can_write_eof():
+            self.transport.write_eof()
+        self.loop.call_later(self.LINGER_SECONDS, self.transport.close)
+
     def data_received(self, data: bytes) -> None:
+        if self._answered:
+            return
         super().data_received(data)
         # h11 leaves IDLE once it has parsed a request's headers (in handle_events above).
         if self.conn.their_state is h11.IDLE:
@@ -84,20 +133,7 @@ class BrassH11Protocol(H11Protocol):
             "bytes), Transfer-Encoding and the header syntax; the request line and headers "
             f"may have at most {self.max_header_bytes} bytes (max_header_bytes)"
         )
-        body = json.dumps(
-            {"type": "about:blank", "title": "Bad Request", "status": 400, "detail": detail}
-        ).encode()
-        headers = [
-            (b"content-type", PROBLEM_JSON.encode()),
-            (b"content-length", str(len(body)).encode()),
-            (b"connection", b"close"),
-        ]
-        # Written raw: the connection closes after it, so h11's view of it no longer matters.
-        head = b"HTTP/1.1 400 Bad Request\r\n" + b"".join(
-            k + b": " + v + b"\r\n" for k, v in headers
-        )
-        self.transport.write(head + b"\r\n" + body)
-        self.transport.close()
+        self._answer_and_close(_raw_problem(400, "Bad Request", detail, []))
 
 
 def uvicorn_config(app, settings: Settings, **kw) -> uvicorn.Config:
@@ -107,8 +143,9 @@ def uvicorn_config(app, settings: Settings, **kw) -> uvicorn.Config:
         app,
         host=settings.host,
         port=settings.port,
-        http=_protocol_class(settings.header_timeout_seconds, settings.max_header_bytes),
-        limit_concurrency=settings.max_connections,
+        http=_protocol_class(settings),
+        # A backstop: BrassH11Protocol refuses connections beyond max_connections first.
+        limit_concurrency=settings.max_connections + 1,
         timeout_keep_alive=settings.keep_alive_seconds,
         h11_max_incomplete_event_size=settings.max_header_bytes,
         **kw,
