@@ -1,0 +1,128 @@
+"""Slow clients against a real ``brass serve``: how long they hold connections.
+
+Starts ``brass serve --workers 0`` (default limits unless given: header timeout
+10 s, body timeout 60 s, 512 connections) on a temporary data directory, opens
+``--clients`` connections that each send a request's first bytes and then one
+more byte every 0.5 s, and prints how many were refused at once (503), how many
+were closed by a deadline, how long the last one lasted, and whether a normal
+request still got through meanwhile.
+
+    python benchmarks/slow_clients.py                      # 1000 header tricklers
+    python benchmarks/slow_clients.py --body --clients 300 # body tricklers
+    python benchmarks/slow_clients.py --env BRASS_HEADER_TIMEOUT_SECONDS=3
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import resource
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[1]
+HEADERS = b"GET /v1/jobs HTTP/1.1\r\nHost: localhost\r\nX-Slow: "
+BODY = (
+    b"POST /v1/jobs HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
+    b"Content-Length: 1000000\r\n\r\n{"
+)
+
+
+def _serve(data_dir: str, port: int, env: dict[str, str]) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "service", "serve", "--workers", "0", "--port", str(port)]
+    proc = subprocess.Popen(
+        [*cmd, "--data-dir", data_dir],
+        cwd=REPO,
+        env={**os.environ, **env},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        with contextlib.suppress(httpx.HTTPError):
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=5).status_code == 200:
+                return proc
+        time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("brass serve did not start")
+
+
+def _run(port: int, clients: int, prefix: bytes, limit: float) -> dict:
+    socks = []
+    for _ in range(clients):
+        s = socket.create_connection(("127.0.0.1", port), timeout=5)
+        s.sendall(prefix)
+        s.setblocking(False)
+        socks.append(s)
+    start = time.monotonic()
+    refused, closed, probe = 0, {}, None
+    while len(closed) < clients and time.monotonic() - start < limit:
+        for i, s in enumerate(socks):
+            if i in closed:
+                continue
+            try:
+                data = s.recv(65536)
+                if data.startswith(b"HTTP/1.1 503"):
+                    refused += 1
+                if not data or data.startswith(b"HTTP/1.1 503"):
+                    closed[i] = time.monotonic() - start
+                    continue
+            except BlockingIOError:
+                pass
+            except OSError:
+                closed[i] = time.monotonic() - start
+                continue
+            with contextlib.suppress(OSError):
+                s.send(b" ")
+        if probe is None and time.monotonic() - start > 1:
+            t = time.monotonic()
+            with contextlib.suppress(httpx.HTTPError):
+                code = httpx.get(f"http://127.0.0.1:{port}/v1/jobs", timeout=5).status_code
+                probe = (code, time.monotonic() - t)
+        time.sleep(0.5)
+    for s in socks:
+        s.close()
+    return {
+        "refused": refused,
+        "closed": len(closed),
+        "open_at_end": clients - len(closed),
+        "last_closed_s": max(closed.values(), default=None),
+        "probe": probe,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clients", type=int, default=1000)
+    parser.add_argument("--body", action="store_true", help="trickle the body, not the headers")
+    parser.add_argument("--limit", type=float, default=120.0, help="give up after (s)")
+    parser.add_argument("--env", action="append", default=[], help="NAME=VALUE for the server")
+    args = parser.parse_args()
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(soft, args.clients + 256)), hard))
+    env = dict(e.split("=", 1) for e in args.env)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = _serve(tmp, port, env)
+        try:
+            result = _run(port, args.clients, BODY if args.body else HEADERS, args.limit)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+    kind = "body" if args.body else "header"
+    print(f"{args.clients} {kind} tricklers, server env {env or 'defaults'}:")
+    for key, value in result.items():
+        print(f"  {key}: {value}")
+
+
+if __name__ == "__main__":
+    main()
