@@ -54,24 +54,34 @@ def _serve(data_dir: str, port: int, env: dict[str, str]) -> subprocess.Popen:
     raise SystemExit("brass serve did not start")
 
 
-def _run(port: int, clients: int, prefix: bytes, limit: float) -> dict:
-    socks = []
-    for _ in range(clients):
-        s = socket.create_connection(("127.0.0.1", port), timeout=5)
+def trickle(
+    port: int,
+    clients: int,
+    prefix: bytes,
+    *,
+    seconds: float,
+    interval: float = 0.5,
+    during=None,
+) -> list[tuple[float | None, bytes]]:
+    """Open ``clients`` connections to 127.0.0.1:``port``, send ``prefix`` on each, then
+    one more byte every ``interval`` s, for at most ``seconds``. Each connection's
+    (seconds until the server closed it, or None; what the server answered on it).
+    ``during()``, if given, is called once, a second in."""
+    socks = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(clients)]
+    for s in socks:
         s.sendall(prefix)
         s.setblocking(False)
-        socks.append(s)
     start = time.monotonic()
-    refused, closed, probe = 0, {}, None
-    while len(closed) < clients and time.monotonic() - start < limit:
+    closed: dict[int, float] = {}
+    answers = [b""] * clients
+    while len(closed) < clients and time.monotonic() - start < seconds:
         for i, s in enumerate(socks):
             if i in closed:
                 continue
             try:
                 data = s.recv(65536)
-                if data.startswith(b"HTTP/1.1 503"):
-                    refused += 1
-                if not data or data.startswith(b"HTTP/1.1 503"):
+                answers[i] += data
+                if not data:
                     closed[i] = time.monotonic() - start
                     continue
             except BlockingIOError:
@@ -81,20 +91,32 @@ def _run(port: int, clients: int, prefix: bytes, limit: float) -> dict:
                 continue
             with contextlib.suppress(OSError):
                 s.send(b" ")
-        if probe is None and time.monotonic() - start > 1:
-            t = time.monotonic()
-            with contextlib.suppress(httpx.HTTPError):
-                code = httpx.get(f"http://127.0.0.1:{port}/v1/jobs", timeout=5).status_code
-                probe = (code, time.monotonic() - t)
-        time.sleep(0.5)
+        if during is not None and time.monotonic() - start > 1:
+            during()
+            during = None
+        time.sleep(interval)
     for s in socks:
         s.close()
+    return [(closed.get(i), answers[i]) for i in range(clients)]
+
+
+def _run(port: int, clients: int, prefix: bytes, limit: float) -> dict:
+    probe = []
+
+    def get_jobs():
+        t = time.monotonic()
+        with contextlib.suppress(httpx.HTTPError):
+            code = httpx.get(f"http://127.0.0.1:{port}/v1/jobs", timeout=5).status_code
+            probe.append((code, round(time.monotonic() - t, 2)))
+
+    result = trickle(port, clients, prefix, seconds=limit, during=get_jobs)
+    times = [t for t, _ in result if t is not None]
     return {
-        "refused": refused,
-        "closed": len(closed),
-        "open_at_end": clients - len(closed),
-        "last_closed_s": max(closed.values(), default=None),
-        "probe": probe,
+        "refused": sum(answer.startswith(b"HTTP/1.1 503") for _, answer in result),
+        "closed": len(times),
+        "open_at_end": clients - len(times),
+        "last_closed_s": round(max(times), 1) if times else None,
+        "probe": probe[0] if probe else None,
     }
 
 

@@ -14,6 +14,8 @@ import time
 
 import pytest
 
+from benchmarks import slow_clients
+from benchmarks.slow_clients import trickle
 from service.problems import scrub_paths
 from service.settings import Settings
 from tests.service.conftest import JSON, REPO, example, wait_job
@@ -323,44 +325,11 @@ def test_errors_keep_the_connection_alive(tight):
     assert "RecursionError" not in tight.output()
 
 
-def _trickle(port: int, count: int, prefix: bytes, byte: bytes, seconds: float) -> list[float]:
-    """Open ``count`` connections, send ``prefix`` on each, then one ``byte`` on each every
-    0.2 s; the seconds until the server closed each one (``seconds`` if it did not)."""
-    socks = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(count)]
-    start = time.monotonic()
-    closed: dict[int, float] = {}
-    for s in socks:
-        s.sendall(prefix)
-        s.setblocking(False)
-    while len(closed) < count and time.monotonic() - start < seconds:
-        for i, s in enumerate(socks):
-            if i in closed:
-                continue
-            try:
-                if s.recv(65536) == b"":
-                    closed[i] = time.monotonic() - start
-                    continue
-            except BlockingIOError:
-                pass
-            except OSError:
-                closed[i] = time.monotonic() - start
-                continue
-            try:
-                s.send(byte)
-            except OSError:
-                closed[i] = time.monotonic() - start
-        time.sleep(0.2)
-    for s in socks:
-        s.close()
-    return [closed.get(i, seconds) for i in range(count)]
-
-
 @pytest.mark.slow
 def test_slow_headers_are_cut_off(tight):
     """30 clients trickling header bytes are all closed near the 1 s header deadline."""
-    times = _trickle(
-        tight.port, 30, b"GET /v1/jobs HTTP/1.1\r\nHost: localhost\r\nX-Slow: ", b"a", 15
-    )
+    result = trickle(tight.port, 30, slow_clients.HEADERS, seconds=15, interval=0.2)
+    times = [t if t is not None else 15 for t, _ in result]
     assert max(times) < 1 + 3, times  # the deadline plus slack for a busy machine
     assert min(times) >= 0.9, times
     assert tight.client().get("/v1/jobs").status_code == 200
@@ -373,13 +342,12 @@ def test_slow_bodies_get_408(tight):
         b"POST /v1/jobs HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
         b"Content-Length: 100000\r\n\r\n{"
     )
-    times = _trickle(tight.port, 10, head, b" ", 15)
+    result = trickle(tight.port, 10, head, seconds=15, interval=0.2)
+    times = [t if t is not None else 15 for t, _ in result]
+    assert all(answer.startswith(b"HTTP/1.1 408") for _, answer in result), result
     assert max(times) < 2 + 3, times
     assert min(times) >= 1.9, times
-    with socket.create_connection(("127.0.0.1", tight.port), timeout=10) as s:
-        s.sendall(head)
-        raw = s.recv(65536)
-    status, body = _status_and_body(raw)
+    status, body = _status_and_body(result[0][1])
     assert status == 408 and "body_timeout_seconds" in body["detail"]
 
 
