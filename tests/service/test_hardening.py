@@ -42,6 +42,14 @@ def test_deeply_nested_json_is_422_not_500(api, body):
     assert submit(api).status_code == 202  # the app goes on
 
 
+def test_json_nested_just_under_the_stack_limit_is_422(api):
+    """Nesting json.loads still takes, but the report of the bad field does not."""
+    doc = example("brass-sphere.json", 32, 24)
+    for depth in range(975, 1000):
+        body = json.dumps({**doc, "camera": "X"}).replace('"X"', "[" * depth + "]" * depth)
+        assert submit(api, body.encode()).status_code == 422, depth
+
+
 # --- Host (item 14)
 
 

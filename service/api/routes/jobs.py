@@ -19,7 +19,7 @@ from jobs.models import (
     JobStatus,
 )
 from kernels.image import FORMATS, normalize_format
-from kernels.scene import FieldError, parse_scene
+from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api.deps import ImagesDep, SettingsDep, StoreDep
 from service.problems import Problem, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
@@ -98,6 +98,15 @@ def request_fingerprint(body: bytes, *, priority: int) -> str:
     return digest.hexdigest()
 
 
+def _parse(body: bytes, limits) -> Scene:
+    """``parse_scene``, with a document nested almost as deep as the stack allows (which
+    json.loads takes but reporting its errors does not) refused like a deeper one."""
+    try:
+        return parse_scene(body, limits)
+    except RecursionError:
+        raise SceneError([FieldError("", "the JSON nests arrays or objects too deeply")]) from None
+
+
 def _image_format(name: str | None) -> str | None:
     if name is None:
         return None
@@ -160,7 +169,7 @@ async def submit_job(
         )
     body = await read_body(request, settings.max_body_bytes)
     # Parsing a large mesh is CPU work: keep it off the event loop.
-    scene = await run_in_threadpool(parse_scene, body, settings.scene_limits)
+    scene = await run_in_threadpool(_parse, body, settings.scene_limits)
     depth = await run_in_threadpool(store.queue_depth)
     if depth >= settings.max_queue:
         raise Problem(
