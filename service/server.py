@@ -98,6 +98,14 @@ class BrassH11Protocol(H11Protocol):
     def data_received(self, data: bytes) -> None:
         if self._answered:
             return
+        if self.conn.their_state is h11.IDLE and self._headers_too_large(data):
+            detail = (
+                f"the request line and headers exceed {self.max_header_bytes} bytes "
+                "(max_header_bytes)"
+            )
+            title = "Request Header Fields Too Large"
+            self._answer_and_close(_raw_problem(431, title, detail, []))
+            return
         super().data_received(data)
         # h11 leaves IDLE once it has parsed a request's headers (in handle_events above).
         if self.conn.their_state is h11.IDLE:
@@ -105,6 +113,14 @@ class BrassH11Protocol(H11Protocol):
                 self._arm_header_deadline()
         else:
             self._disarm_header_deadline()
+
+    def _headers_too_large(self, data: bytes) -> bool:
+        """Whether the request being received has more than ``max_header_bytes`` before
+        its blank line. (h11's own limit applies only while a request is incomplete:
+        headers that arrive whole in one read pass it at any size.)"""
+        pending = self.conn.trailing_data[0] + data
+        limit = self.max_header_bytes
+        return len(pending) > limit and pending.find(b"\r\n\r\n", 0, limit + 4) == -1
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm_header_deadline()

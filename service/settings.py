@@ -143,7 +143,7 @@ class Settings(BaseSettings):
         60.0, description="a request body that takes longer to arrive is refused (408)"
     )
     max_header_bytes: Annotated[int, Field(ge=1024)] = Field(
-        16384, description="request line and headers beyond this size are refused (400)"
+        16384, description="request line and headers beyond this size are refused (431)"
     )
 
     @field_validator("allowed_hosts", mode="before")

@@ -320,6 +320,19 @@ def test_bad_content_length_is_problem_json(tight, length):
 
 
 @pytest.mark.slow
+def test_oversized_headers_are_problem_json(tight):
+    request = b"GET /v1/jobs HTTP/1.1\r\nHost: localhost\r\nX-Big: " + b"a" * 20000 + b"\r\n\r\n"
+    status, body = _status_and_body(_raw(tight.port, request))
+    assert status == 431 and "max_header_bytes" in body["detail"]
+    trickled = b"GET /v1/jobs HTTP/1.1\r\nHost: localhost\r\n" + b"X-A: b\r\n" * 3000
+    status, body = _status_and_body(_raw(tight.port, trickled))
+    assert status in (400, 431) and "max_header_bytes" in body["detail"]
+    ok = b"GET /v1/jobs HTTP/1.1\r\nHost: localhost\r\nX-Big: " + b"a" * 15000 + b"\r\n"
+    raw = _raw(tight.port, ok + b"Connection: close\r\n\r\n")
+    assert raw.startswith(b"HTTP/1.1 200"), raw[:200]
+
+
+@pytest.mark.slow
 def test_errors_keep_the_connection_alive(tight):
     """A refused deep document and a refused Host leave the keep-alive connection usable."""
     client = tight.client()
