@@ -151,7 +151,7 @@ def test_bad_input_over_http(server, http):
     r = http.post("/v1/jobs", content=b" " * (limit + 1), headers=JSON)
     assert r.status_code == 413 and "max_body_bytes" in r.json()["detail"]
     head = (
-        b"POST /v1/jobs HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n"
+        b"POST /v1/jobs HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
         b"Content-Length: 1000000000\r\n\r\n"
     )
     answer, _, finished = _raw_request(
@@ -159,7 +159,7 @@ def test_bad_input_over_http(server, http):
     )
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert not finished
-    head = b"POST /v1/jobs HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+    head = b"POST /v1/jobs HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
     chunk = b"10000\r\n" + b" " * 65536 + b"\r\n"
     answer, sent, finished = _raw_request(server.port, head, iter(lambda: chunk, None), 64 * limit)
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
