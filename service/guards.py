@@ -8,6 +8,7 @@ copies every request). :func:`install` adds them to an app in their order.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import socket
@@ -30,10 +31,13 @@ _WILDCARD_BINDS = ("0.0.0.0", "::", "")
 
 def allowed_hosts(settings: Settings) -> list[str]:
     """The Host names served: loopback, the bind host and ``allowed_hosts``. A wildcard
-    bind (0.0.0.0, ::) adds this machine's host name and fully qualified name."""
+    bind (0.0.0.0, ::) adds this machine's host name, its fully qualified name and the
+    addresses the name resolves to (what a load balancer's health check may send)."""
     names = [*LOOPBACK_NAMES, *settings.allowed_hosts]
     if settings.host in _WILDCARD_BINDS:
         names += [socket.gethostname(), socket.getfqdn()]
+        with contextlib.suppress(OSError):
+            names += socket.gethostbyname_ex(socket.gethostname())[2]
     else:
         names.append(settings.host)
     return sorted({n.strip("[]").lower() for n in names if n})

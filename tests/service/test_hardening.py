@@ -80,6 +80,8 @@ def test_allowed_hosts_from_the_environment(monkeypatch, tmp_path):
     assert allowed_hosts(settings) == sorted(
         ["*.b.example", "10.0.0.7", "127.0.0.1", "::1", "a.example", "localhost"]
     )
+    wildcard = allowed_hosts(Settings(data_dir=tmp_path, host="0.0.0.0"))
+    assert socket.gethostname().lower() in wildcard and "0.0.0.0" not in wildcard
 
 
 # --- tokens (item 15)
