@@ -22,6 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from kernels.scene import FieldError, SceneError
+from kernels.scene import _format_loc as format_loc  # the one JSON-path formatter
 
 __all__ = [
     "PROBLEM_JSON",
@@ -92,20 +93,9 @@ def scene_problem(exc: SceneError) -> Problem:
     )
 
 
-def _loc_path(loc: tuple) -> str:
-    """FastAPI's ``("query", "limit")`` -> ``"query.limit"``; list indices as ``[i]``."""
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += f".{part}" if out else str(part)
-    return out
-
-
 def _request_validation_problem(exc: RequestValidationError) -> Problem:
     errors = [
-        FieldError(_loc_path(tuple(e.get("loc", ()))), e.get("msg", "")) for e in exc.errors()
+        FieldError(format_loc(tuple(e.get("loc", ()))), e.get("msg", "")) for e in exc.errors()
     ]
     detail = "; ".join(str(e) for e in errors) or "the request is not valid"
     return Problem(

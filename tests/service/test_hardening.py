@@ -80,6 +80,8 @@ def test_allowed_hosts_from_the_environment(monkeypatch, tmp_path):
     assert allowed_hosts(settings) == sorted(
         ["*.b.example", "10.0.0.7", "127.0.0.1", "::1", "a.example", "localhost"]
     )
+    monkeypatch.setenv("BRASS_ALLOWED_HOSTS", '["c.example"]')  # as worker_environment writes it
+    assert Settings(data_dir=tmp_path).allowed_hosts == ["c.example"]
     wildcard = allowed_hosts(Settings(data_dir=tmp_path, host="0.0.0.0"))
     assert socket.gethostname().lower() in wildcard and "0.0.0.0" not in wildcard
 
