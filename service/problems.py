@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from kernels.scene import FieldError, SceneError
-from kernels.scene import _format_loc as format_loc  # the one JSON-path formatter
+from kernels.scene_errors import format_loc  # the one JSON-path formatter
 
 __all__ = [
     "PROBLEM_JSON",
