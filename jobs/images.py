@@ -60,6 +60,7 @@ from jobs.db import Database
 from jobs.schema import images as images_t
 from jobs.schema import jobs as jobs_t
 from kernels.files import atomic_write, fsync_dir
+from kernels.formats import FORMATS, normalize_format
 
 __all__ = [
     "MAX_CONVERT_PIXELS",
@@ -217,7 +218,6 @@ class FileImageStore:
         """The image as a ``format`` file (png, jpg, exr, tiff; aliases too),
         converted from the master on first request and cached. FileNotFoundError once
         deleted; :class:`ImageTooLarge` for a conversion over ``max_pixels``."""
-        from kernels.image import FORMATS, normalize_format
 
         format = normalize_format(format)
         master = self.path(image_key)
@@ -342,7 +342,6 @@ class DatabaseImageStore:
         """The image as a ``format`` file: from this host's cache, else from the
         master read from the database (then cached, and converted from there).
         FileNotFoundError once deleted; :class:`ImageTooLarge` as the file store."""
-        from kernels.image import normalize_format
 
         format = normalize_format(format)
         if not self.cache.exists(image_key):  # checks the key

@@ -25,6 +25,7 @@ from typing import Annotated
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from jobs.images import MAX_CONVERT_PIXELS
 from kernels.scene import SceneLimits
 
 __all__ = ["Settings", "is_loopback", "token_weakness"]
@@ -141,6 +142,11 @@ class Settings(BaseSettings):
     )
     retry_after_seconds: Annotated[int, Field(ge=1)] = Field(
         30, description="the Retry-After of a 429"
+    )
+    max_convert_pixels: Annotated[int, Field(ge=1)] = Field(
+        MAX_CONVERT_PIXELS,
+        description="largest image converted on demand to another format (422 beyond; "
+        "the stored EXR master is always served)",
     )
 
     # --- the client commands (brass submit / brass jobs)

@@ -219,7 +219,7 @@ def _save_image(args: argparse.Namespace, job: dict, image) -> None:
 
 
 def _extension(content_type: str | None) -> str:
-    from kernels.image import FORMATS
+    from kernels.formats import FORMATS
 
     media = (content_type or "").split(";")[0].strip()
     return next((f.extension for f in FORMATS.values() if f.content_type == media), ".img")

@@ -67,7 +67,7 @@ def _setting_name(loc: tuple) -> str:
 
 def output_format(path: str) -> str:
     """The image format named by ``-o PATH``'s extension."""
-    from kernels.image import format_from_path
+    from kernels.formats import format_from_path
 
     try:
         return format_from_path(path)

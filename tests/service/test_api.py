@@ -299,6 +299,21 @@ def test_image_409_until_succeeded_then_410_when_gone(api):
     assert_problem(api.get(url), 410, "expired")
 
 
+def test_conversion_beyond_max_convert_pixels_is_422_and_exr_still_served(make_api):
+    import numpy as np
+
+    api = make_api(max_convert_pixels=20 * 30 - 1)
+    store, images = api.app.state.store, api.app.state.images
+    job = submit(api).json()
+    claim = store.claim("w", lease_seconds=30)
+    key = images.put(claim.job.id, claim.attempt, np.full((20, 30, 3), 0.5, np.float32), {})
+    assert store.complete(claim.job.id, claim.attempt, stats={"rays": 600}, image_key=key)
+    url = f"/v1/jobs/{job['id']}/image"
+    assert_problem(api.get(url, params={"format": "png"}), 422, "max_convert_pixels")
+    exr = api.get(url, params={"format": "exr"})
+    assert exr.status_code == 200 and exr.headers["content-type"] == "image/x-exr"
+
+
 # --- auth
 
 

@@ -219,11 +219,6 @@ def test_idempotency_key_covers_query_parameters(api):
     assert stored.body_sha256 == hashlib.sha256(scene_bytes()).hexdigest()  # as before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs the jobs engineer's JobStore.submit that checks the Idempotency-Key "
-    "before the queue limit (and the route then leaving the limit to the store)",
-)
 def test_idempotent_replay_under_a_full_queue_is_200(make_api):
     api = make_api(max_queue=1)
     key = {"Idempotency-Key": "full-1"}

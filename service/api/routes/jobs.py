@@ -10,6 +10,7 @@ from fastapi import APIRouter, Header, Path, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from jobs.images import ImageTooLarge
 from jobs.models import (
     IdempotencyConflict,
     InvalidCursor,
@@ -17,8 +18,9 @@ from jobs.models import (
     Job,
     JobNotFound,
     JobStatus,
+    QueueFull,
 )
-from kernels.image import FORMATS, normalize_format
+from kernels.formats import FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api.deps import ImagesDep, SettingsDep, StoreDep
 from service.problems import Problem, scrub_paths
@@ -169,16 +171,6 @@ async def submit_job(
     body = await read_body(request, settings.max_body_bytes)
     # Parsing a large mesh is CPU work: keep it off the event loop.
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
-    depth = await run_in_threadpool(store.queue_depth)
-    if depth >= settings.max_queue:
-        raise Problem(
-            429,
-            f"the queue is full ({depth} jobs waiting, max_queue = {settings.max_queue}); "
-            f"try again in {settings.retry_after_seconds} s",
-            type="queue-full",
-            title="Queue full",
-            headers={"Retry-After": str(settings.retry_after_seconds)},
-        )
     try:
         job, created = await run_in_threadpool(
             lambda: store.submit(
@@ -188,8 +180,18 @@ async def submit_job(
                 idempotency_key=idempotency_key,
                 body_sha256=request_fingerprint(body, priority=priority),
                 max_attempts=settings.max_attempts,
+                max_queue=settings.max_queue,
             )
         )
+    except QueueFull as exc:
+        # The store checks the Idempotency-Key first: a replay is answered even when full.
+        raise Problem(
+            429,
+            f"{exc}; try again in {settings.retry_after_seconds} s",
+            type="queue-full",
+            title="Queue full",
+            headers={"Retry-After": str(settings.retry_after_seconds)},
+        ) from None
     except IdempotencyConflict:
         raise Problem(
             422,
@@ -257,6 +259,7 @@ def get_job(request: Request, job_id: JobId, store: StoreDep):
 )
 def get_image(
     job_id: JobId,
+    settings: SettingsDep,
     store: StoreDep,
     images: ImagesDep,
     format: Annotated[
@@ -297,9 +300,16 @@ def get_image(
         raise expired
     fmt = asked or job.output_format
     try:
-        data = images.get_bytes(job.image_key, fmt)
+        data = images.get_bytes(job.image_key, fmt, max_pixels=settings.max_convert_pixels)
     except FileNotFoundError:
         raise expired from None
+    except ImageTooLarge as exc:
+        raise Problem(
+            422,
+            f"query.format: {exc} (the server's max_convert_pixels)",
+            type="conversion-too-large",
+            title="Image too large to convert",
+        ) from None
     info = FORMATS[fmt]
     return Response(
         data,
