@@ -40,9 +40,15 @@ class RenderResult:
     stats: dict = field(default_factory=dict)
 
 
-# Pixels per tile: small enough for a cancel to land within ~0.1 s on the
-# heavy scenes, large enough that the per-launch cost stays under 1 %.
-_TILE_PIXELS = 1 << 18
+# Automatic tiles (``tile_rows=None``) are sized from the measured time of the
+# previous tile to take about TILE_SECONDS each: a cancel or a lost lease then
+# lands within about that, whatever the scene's cost per pixel, and a launch
+# (tens of microseconds) stays far below 1 % of a tile.  The first tile has
+# _FIRST_TILE_SAMPLES pixel-samples; a tile grows at most _TILE_GROWTH-fold
+# over the previous one, so a fast first tile cannot make a huge second one.
+TILE_SECONDS = 0.25
+_FIRST_TILE_SAMPLES = 1 << 16
+_TILE_GROWTH = 2
 
 
 # One fixed work-group size: PoCL compiles a work-group function per local
@@ -335,6 +341,37 @@ class Renderer:
             result[sel] = flat[index[sel]]
         return result
 
+    def _run_tiles(self, kernel, width, height, blocks, tile_rows, spp, progress, cancelled):
+        """Launch ``kernel`` in bands of whole block rows through the global offset.
+
+        Each pixel's value depends only on its own coordinates, so the image is
+        the same bit for bit whatever the bands are.  ``tile_rows`` fixes the
+        band height; None sizes each band from the previous one's measured time
+        (see TILE_SECONDS).  After each band: ``progress(fraction)``, then
+        ``cancelled()`` (RenderCancelled if true).
+        """
+        bw, bh = blocks
+        blocks_x = _pad(-(-width // bw))
+        rows = tile_rows or max(1, _FIRST_TILE_SAMPLES // (width * spp))
+        rows = max(bh, -(-rows // bh) * bh)
+        row0 = 0
+        while row0 < height:
+            n = min(rows, height - row0)
+            grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
+            t0 = time.perf_counter()
+            cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE, offset)
+            self.queue.finish()  # pyopencl releases the GIL while it waits
+            took = time.perf_counter() - t0
+            row0 += n
+            done = row0 / height
+            if progress is not None:
+                progress(done)
+            if cancelled is not None and done < 1 and cancelled():
+                raise RenderCancelled(f"cancelled after {row0} of {height} rows")
+            if not tile_rows:
+                want = n * TILE_SECONDS / max(took, 1e-6)
+                rows = max(bh, int(min(want, n * _TILE_GROWTH)) // bh * bh)
+
     def render(
         self,
         scene: Scene,
@@ -376,20 +413,8 @@ class Renderer:
             kernel = cl.Kernel(program, "render")
             kernel.set_args(*args, out)
 
-            # Tiles are bands of whole block rows, launched through the global offset
-            rows = tile_rows or max(1, _TILE_PIXELS // width)
-            rows = max(bh, -(-rows // bh) * bh)
-            blocks_x = _pad(-(-width // bw))
-            for row0 in range(0, height, rows):
-                n = min(rows, height - row0)
-                grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
-                cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE, offset)
-                self.queue.finish()
-                done = (row0 + n) / height
-                if progress is not None:
-                    progress(done)
-                if cancelled is not None and done < 1 and cancelled():
-                    raise RenderCancelled(f"cancelled after {row0 + n} of {height} rows")
+            self._run_tiles(kernel, width, height, (bw, bh), tile_rows,
+                            scene.render.samples_per_pixel, progress, cancelled)  # fmt: skip
             # Map once so the host view is coherent (a no-op copy on PoCL's CPU device)
             mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0,
                                               image.shape, image.dtype)  # fmt: skip
