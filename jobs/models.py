@@ -136,6 +136,8 @@ class WorkerRecord:
     jobs_done: int
     state: str
     """active, lost (silent for longer than its lease) or stopped (cleanly)."""
+    problem: str | None = None
+    """Why the worker is unhealthy (e.g. its storage is not writable); None if healthy."""
 
     def to_api(self) -> dict:
         return {
@@ -144,6 +146,8 @@ class WorkerRecord:
             "pid": self.pid,
             "device": self.device,
             "state": self.state,
+            "healthy": self.problem is None,
+            "problem": self.problem,
             "current_job": self.current_job,
             "jobs_done": self.jobs_done,
             "started_at": iso_utc(self.started_at),

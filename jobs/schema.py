@@ -83,6 +83,8 @@ jobs = sa.Table(
     sa.Column("heartbeat_at", UTCDateTime),
     sa.Column("image_key", sa.String(128)),
     sa.Column("expired", sa.Boolean, nullable=False, server_default=sa.false()),
+    # not claimable before this (a job handed back after a storage fault, backing off).
+    sa.Column("not_before", UTCDateTime),
     sa.CheckConstraint(_status_check, name="ck_jobs_status"),
     sa.UniqueConstraint("id", name="uq_jobs_id"),
     sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),
@@ -125,6 +127,8 @@ workers = sa.Table(
     sa.Column("current_job", sa.String(32)),
     sa.Column("jobs_done", sa.Integer, nullable=False, server_default="0"),
     sa.Column("state", sa.String(16), nullable=False),
+    # why the worker is unhealthy (its storage is not writable); None when healthy.
+    sa.Column("problem", sa.Text),
     sa.CheckConstraint(
         "state IN (" + ", ".join(f"'{s}'" for s in WORKER_STATES) + ")", name="ck_workers_state"
     ),

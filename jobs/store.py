@@ -440,7 +440,10 @@ class JobStore:
             seq = conn.execute(
                 self.backend.lock_rows(
                     sa.select(jobs_t.c.seq)
-                    .where(jobs_t.c.status == _Q)
+                    .where(
+                        jobs_t.c.status == _Q,
+                        sa.or_(jobs_t.c.not_before.is_(None), jobs_t.c.not_before <= now),
+                    )
                     .order_by(jobs_t.c.priority.desc(), jobs_t.c.seq)
                     .limit(1)
                 )
@@ -617,6 +620,41 @@ class JobStore:
             progress=0.0,
         )
 
+    def defer(
+        self,
+        job_id: str,
+        attempt: int,
+        *,
+        error: str,
+        base_seconds: float = 1.0,
+        max_seconds: float = 300.0,
+    ) -> float | None:
+        """running -> queued, not claimable for a back-off delay: the worker could not
+        store the image (a storage fault, not the job's). Like :meth:`release` it does
+        not count against ``max_attempts``; ``error`` says why it waits. The delay
+        doubles with each deferral of the job, from ``base_seconds`` up to
+        ``max_seconds``. Returns the delay, or None if ``attempt`` no longer holds
+        the job."""
+        earlier = self._retrying(lambda _: self._all(
+            sa.select(sa.func.count()).select_from(claims_t).where(
+                claims_t.c.job_id == job_id, claims_t.c.outcome == "deferred"
+            )
+        ))[0][0]  # fmt: skip
+        delay = min(float(max_seconds), float(base_seconds) * 2.0 ** min(earlier, 30))
+        deferred = self._finish(
+            job_id,
+            attempt,
+            "deferred",
+            status=_Q,
+            releases=jobs_t.c.releases + 1,
+            worker_id=None,
+            started_at=None,
+            progress=0.0,
+            error=error,
+            not_before=self.now() + timedelta(seconds=delay),
+        )
+        return delay if deferred else None
+
     def reap_expired(self) -> int:
         """Take up every running job whose lease has run out: back to queued, or
         failed once ``max_attempts`` claims have expired; mark workers silent past
@@ -751,6 +789,7 @@ class JobStore:
             "started_at": now,
             "current_job": None,
             "jobs_done": 0,
+            "problem": None,
             **self._alive(now, lease_seconds),
         }
 
@@ -777,6 +816,17 @@ class JobStore:
                 ).rowcount
 
         return self._retrying(beat) == 1
+
+    def worker_problem(self, worker_id: str, problem: str | None) -> None:
+        """Record why ``worker_id`` is unhealthy (None: healthy again)."""
+
+        def record(_):
+            with self._write() as conn:
+                conn.execute(
+                    workers_t.update().where(workers_t.c.id == worker_id).values(problem=problem)
+                )
+
+        self._retrying(record)
 
     def worker_stopped(self, worker_id: str) -> None:
         """``worker_id`` stopped cleanly (its job was finished or handed back)."""
@@ -817,6 +867,7 @@ class JobStore:
                 current_job=None if silent else r.current_job,
                 jobs_done=r.jobs_done,
                 state="lost" if silent else r.state,
+                problem=r.problem,
             )
             records.append(record)
         return records

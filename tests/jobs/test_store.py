@@ -510,7 +510,7 @@ def test_workers_register_claim_heartbeat_and_finish(store, clock):
     assert store.workers()[0].jobs_done == 1  # done means rendered to success
     assert w.to_api() == {
         "id": "w1", "host": "render-1", "pid": 42, "device": "pthread-cpu", "state": "active",
-        "current_job": None, "jobs_done": 1, "started_at": "2026-12-14T12:00:00.000Z",
+        "healthy": True, "problem": None, "current_job": None, "jobs_done": 1, "started_at": "2026-12-14T12:00:00.000Z",
         "last_heartbeat": "2026-12-14T12:00:03.000Z",
     }  # fmt: skip
 
