@@ -1,10 +1,12 @@
 """Render workers: claim a job, render it in tiles on OpenCL, store the image.
 
 A worker is one process with one OpenCL context (:class:`kernels.render.Renderer`).
-It holds a lease on the job it renders and extends it from the renderer's per-tile
-callback; every tile it also checks (a cheap read) that it still owns the job, so a
-cancel or a lost lease stops the render within one tile. Every write carries the
-claim's attempt number (see :mod:`jobs.store`).
+It holds a lease on the job it renders, kept alive by a thread
+(:class:`jobs.heartbeat.LeaseKeeper`) that runs while a tile is in flight, however
+long the tile takes; the thread also notices at once when the job was cancelled or
+taken up again, and the render stops at the next tile (automatic tiles take about
+:data:`kernels.render.TILE_SECONDS`) without writing anything. Every write carries
+the claim's attempt number (see :mod:`jobs.store`).
 
 Shutdown (SIGTERM or SIGINT, or the ``stop`` event): no new job is claimed; the
 running one may finish within ``shutdown_grace`` seconds, else it is stopped at the
@@ -14,8 +16,12 @@ never lost; a worker killed outright loses only its lease, and the job is taken 
 again when the lease runs out.
 
 A render that fails (scene refused, kernel build error, device error, out of
-memory, the image cannot be written) fails its job with the reason; the worker opens
-a fresh OpenCL context and goes on with the next job.
+memory) fails its job with the reason; the worker opens a fresh OpenCL context and
+goes on with the next job. An image that cannot be stored because the disk is
+read-only, full or gone is the host's fault, not the job's (:mod:`jobs.storage`):
+the job is handed back with a back-off (:meth:`jobs.store.JobStore.defer`, no attempt
+burnt), the worker records the problem in its registry row (``GET /v1/workers``
+shows it unhealthy) and claims nothing until its storage passes a probe again.
 
 Registry and waiting: :meth:`Worker.run_forever` registers the worker in the store's
 ``workers`` table (host, pid, device) and keeps it fresh (claims and job heartbeats
@@ -38,6 +44,7 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
+from jobs.heartbeat import LeaseKeeper
 from jobs.images import (
     DatabaseImageStore,
     ImageStore,
@@ -46,6 +53,7 @@ from jobs.images import (
     parse_image_key,
 )
 from jobs.models import Claim, JobNotFound
+from jobs.storage import image_dirs, is_storage_error, storage_problem
 from jobs.store import JobStore
 from kernels.render import RenderCancelled, Renderer, RenderError
 from kernels.scene import SceneError, SceneLimits, parse_scene
@@ -77,12 +85,20 @@ class Worker:
         sweep_seconds: float = 60.0,
         renderer: Renderer | None = None,
         idle_poll_seconds: float | None = None,
+        storage_backoff_seconds: float = 1.0,
+        max_storage_backoff_seconds: float = 300.0,
+        job_retention_seconds: float | None = None,
     ):
-        """``heartbeat_seconds``: at most one lease-extending write per this many
-        seconds (default ``min(0.25, lease_seconds / 4)``); between them each tile
-        makes a cheap ownership read. ``lease_seconds`` must cover the kernel build
-        plus one tile. ``image_ttl_seconds``: when set, the idle worker expires
-        finished images that old (and deletes orphans) every ``sweep_seconds``.
+        """``heartbeat_seconds``: how often the lease thread looks at the job while
+        it renders (default ``min(0.25, lease_seconds / 4)``): a heartbeat write
+        when the progress changed or a third of the lease passed, else a cheap
+        ownership read. ``storage_backoff_seconds``: after a storage fault the job
+        waits this long, doubling with each fault up to
+        ``max_storage_backoff_seconds``; the worker probes its storage as often.
+        ``image_ttl_seconds``: when set, the idle worker expires finished images
+        that old (and deletes orphans) every ``sweep_seconds``; with
+        ``job_retention_seconds`` too, it also prunes old finished jobs
+        (:func:`sweep_images`).
         ``renderer``: use this one instead of opening ``device``.
         ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
         worker looks for work it was not told about (default ``max(2, poll_seconds)``)."""
@@ -102,6 +118,12 @@ class Worker:
         self.shutdown_grace = float(shutdown_grace)
         self.image_ttl_seconds = image_ttl_seconds
         self.sweep_seconds = sweep_seconds
+        self.job_retention_seconds = job_retention_seconds
+        self.storage_backoff_seconds = float(storage_backoff_seconds)
+        self.max_storage_backoff_seconds = float(max_storage_backoff_seconds)
+        self.storage_problem: str | None = None  # set while storage is faulty
+        self._storage_faults = 0  # probes failed in a row
+        self._next_storage_probe = 0.0
         self.idle_poll_seconds = (
             max(2.0, self.poll_seconds) if idle_poll_seconds is None else idle_poll_seconds
         )
@@ -156,8 +178,11 @@ class Worker:
     # -- one job -------------------------------------------------------------------
 
     def run_once(self) -> bool:
-        """Claim and process one job; False if the queue was empty."""
+        """Claim and process one job; False if the queue was empty (or, while the
+        worker's storage is faulty, if it still fails its probe)."""
         renderer = self.renderer  # open the device before taking a job
+        if not self._storage_ok():
+            return False
         claim = self.store.claim(self.worker_id, self.lease_seconds)
         if claim is None:
             return False
@@ -173,58 +198,69 @@ class Worker:
         except SceneError as exc:
             self._fail(claim, f"invalid scene: {exc}")
             return
-
-        state = {"progress": 0.0, "last_write": time.monotonic(), "why": None}
+        keeper = LeaseKeeper(
+            self.store,
+            job.id,
+            attempt,
+            lease_seconds=self.lease_seconds,
+            check_seconds=min(self.heartbeat_seconds, self.lease_seconds / 3),
+            on_write=self._heard,
+        )
+        why: list[str] = []
 
         def progress(fraction: float) -> None:
-            state["progress"] = fraction
+            keeper.progress = fraction
 
         def cancelled() -> bool:
+            # The thread notices a lost job during a long tile; the read here makes
+            # a cancel land within one tile however short the tiles are.
             if self._interrupt_now():
-                state["why"] = "stop"
-                return True
-            now = time.monotonic()
+                why.append("stop")
+            elif keeper.lost.is_set() or not self._owns(job.id, attempt):
+                why.append("lost")
+            return bool(why)
+
+        with keeper:
             try:
-                if now - state["last_write"] >= self.heartbeat_seconds:
-                    owned = self.store.heartbeat(
-                        job.id,
-                        attempt,
-                        progress=state["progress"],
-                        lease_seconds=self.lease_seconds,
-                    )
-                    state["last_write"] = self._last_beat = now
-                else:
-                    owned = self.store.owns(job.id, attempt)
-            except SQLAlchemyError as exc:
-                # The store is unreachable for now: keep rendering; the lease
-                # decides, and the final write is fenced anyway.
-                log.warning("worker %s: heartbeat for %s failed: %s", self.worker_id, job.id, exc)
-                return False
-            if not owned:
-                state["why"] = "lost"
-            return not owned
-
-        try:
-            result = renderer.render(
-                scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows
-            )
-        except RenderCancelled:
-            if state["why"] == "stop":
-                if self.store.release(job.id, attempt):
+                result = renderer.render(
+                    scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows
+                )
+            except RenderCancelled:
+                if why == ["stop"] and self.store.release(job.id, attempt):
                     log.info("worker %s: job %s handed back to the queue", self.worker_id, job.id)
-            else:
-                log.info("worker %s: job %s cancelled or taken up again", self.worker_id, job.id)
-            return
-        except RenderError as exc:
-            self._reset_renderer()
-            self._fail(claim, str(exc))
-            return
-        except Exception as exc:  # any render failure fails the job only
-            log.exception("worker %s: job %s: render failed", self.worker_id, job.id)
-            self._reset_renderer()
-            self._fail(claim, f"render failed: {type(exc).__name__}: {exc}")
-            return
+                elif why != ["stop"]:
+                    log.info(
+                        "worker %s: job %s cancelled or taken up again", self.worker_id, job.id
+                    )
+                return
+            except RenderError as exc:
+                self._reset_renderer()
+                self._fail(claim, str(exc))
+                return
+            except Exception as exc:  # any render failure fails the job only
+                log.exception("worker %s: job %s: render failed", self.worker_id, job.id)
+                self._reset_renderer()
+                self._fail(claim, f"render failed: {type(exc).__name__}: {exc}")
+                return
+            if keeper.lost.is_set():  # lost during the last tile: write nothing
+                log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+                return
+            self._store_result(claim, result)
 
+    def _owns(self, job_id: str, attempt: int) -> bool:
+        try:
+            return self.store.owns(job_id, attempt)
+        except SQLAlchemyError as exc:  # unreachable for now: the lease decides
+            log.warning("worker %s: ownership check of %s failed: %s", self.worker_id, job_id, exc)
+            return True
+
+    def _heard(self, monotonic_time: float) -> None:
+        """A heartbeat refreshed our registry row (called from the lease thread)."""
+        self._last_beat = monotonic_time
+
+    def _store_result(self, claim: Claim, result) -> None:
+        """Store the image and complete the job; a storage fault defers it instead."""
+        job, attempt = claim.job, claim.attempt
         metadata = {
             "Software": "brass",
             "brass:job_id": job.id,
@@ -240,7 +276,11 @@ class Worker:
             return
         except SQLAlchemyError:
             raise  # the database is unreachable (after retries): the lease decides
-        except Exception as exc:  # disk full, OIIO error: fail the job
+        except Exception as exc:  # a full or read-only disk defers; an OIIO error fails
+            problem = is_storage_error(exc, image_dirs(self.images))
+            if problem is not None:
+                self._storage_fault(claim, problem)
+                return
             log.exception("worker %s: job %s: cannot store the image", self.worker_id, job.id)
             self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
             return
@@ -258,6 +298,51 @@ class Worker:
     def _fail(self, claim: Claim, error: str) -> None:
         log.warning("worker %s: job %s failed: %s", self.worker_id, claim.job.id, error)
         self.store.fail(claim.job.id, claim.attempt, error=error)
+
+    # -- storage faults ------------------------------------------------------------
+
+    def _storage_fault(self, claim: Claim, problem: str) -> None:
+        """Hand the job back with a back-off and mark this worker unhealthy."""
+        delay = self.store.defer(
+            claim.job.id,
+            claim.attempt,
+            error=f"waiting for storage (no attempt used): {problem}",
+            base_seconds=self.storage_backoff_seconds,
+            max_seconds=self.max_storage_backoff_seconds,
+        )
+        log.warning(
+            "worker %s: job %s handed back for %s s: %s",
+            self.worker_id,
+            claim.job.id,
+            "?" if delay is None else f"{delay:g}",
+            problem,
+        )
+        self._storage_faults = 0
+        self._set_storage_problem(problem)
+
+    def _set_storage_problem(self, problem: str | None) -> None:
+        if problem is not None:
+            delay = self.storage_backoff_seconds * 2.0 ** min(self._storage_faults, 30)
+            self._next_storage_probe = time.monotonic() + min(
+                delay, self.max_storage_backoff_seconds
+            )
+            self._storage_faults += 1
+        if problem != self.storage_problem:
+            self.store.worker_problem(self.worker_id, problem)
+            self.storage_problem = problem
+            if problem is None:
+                log.info("worker %s: storage writable again", self.worker_id)
+                self._storage_faults = 0
+
+    def _storage_ok(self) -> bool:
+        """True unless the storage was faulty and still fails its probe (looked at no
+        more often than the back-off allows)."""
+        if self.storage_problem is None:
+            return True
+        if time.monotonic() < self._next_storage_probe:
+            return False
+        self._set_storage_problem(storage_problem(image_dirs(self.images)))
+        return self.storage_problem is None
 
     # -- the loop ------------------------------------------------------------------
 

@@ -61,6 +61,8 @@ class WorkerOut(BaseModel):
     pid: int
     device: str | None = Field(description="its OpenCL device")
     state: str = Field(description="active | lost (silent past its lease) | stopped")
+    healthy: bool = Field(description="false while its storage is not writable")
+    problem: str | None = Field(description="why it is unhealthy, if it is")
     current_job: str | None = Field(description="the job it is rendering, if any")
     jobs_done: int = Field(description="jobs it has rendered to success")
     started_at: str

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import random
 import threading
 import time
 
@@ -9,6 +11,7 @@ import numpy as np
 import pytest
 from sqlalchemy.exc import OperationalError
 
+from jobs.heartbeat import LeaseKeeper
 from jobs.models import JobStatus
 from jobs.store import JobStore
 from jobs.worker import Worker, sweep_images
@@ -264,3 +267,115 @@ def test_the_loop_survives_errors_outside_a_render(
     stop.set()
     thread.join(10)
     assert not thread.is_alive()
+
+
+# -- the lease while a tile runs -------------------------------------------------------
+
+
+def test_the_lease_thread_keeps_a_job_while_the_render_thread_blocks(live_store):
+    """No tile boundary for 2 s, a 0.6 s lease: the thread's heartbeats keep the job."""
+    job = submit(live_store)
+    claim = live_store.claim("w-test", 0.6)
+    with LeaseKeeper(live_store, job.id, claim.attempt, lease_seconds=0.6, check_seconds=0.1) as k:
+        time.sleep(2.0)  # what a long kernel wait looks like to other threads
+        assert live_store.reap_expired() == 0
+        assert live_store.claim("w-other", 0.6) is None
+        assert k.writes >= 3 and not k.lost.is_set()
+    assert live_store.owns(job.id, claim.attempt)
+
+
+def test_the_lease_thread_notices_a_cancel_at_once(live_store):
+    job = submit(live_store)
+    claim = live_store.claim("w-test", 30)
+    with LeaseKeeper(live_store, job.id, claim.attempt, lease_seconds=30, check_seconds=0.05) as k:
+        live_store.cancel(job.id)
+        assert k.lost.wait(2.0)
+
+
+def many_mirrors(spp: int, size: int = 256, spheres: int = 300, lights: int = 16) -> dict:
+    """The scene of the bug report: 300 reflective spheres, 16 lights, depth 16
+    (seeded, so every run renders the same one)."""
+    rng = random.Random(9)
+    objects = [
+        {
+            "type": "sphere",
+            "center": [rng.uniform(-4, 4), rng.uniform(-3, 3), rng.uniform(-6, 0)],
+            "radius": rng.uniform(0.2, 0.6),
+            "material": "chrome",
+        }
+        for _ in range(spheres)
+    ]
+    objects.append(
+        {"type": "plane", "point": [0, -3.5, 0], "normal": [0, 1, 0], "material": "chrome"}
+    )
+    return {
+        "version": 1,
+        "camera": {"position": [0, 0, 8], "look_at": [0, 0, -2], "width": size, "height": size},
+        "lights": [
+            {
+                "type": "point",
+                "position": [rng.uniform(-6, 6), 6, rng.uniform(-4, 6)],
+                "intensity": 0.1,
+            }
+            for _ in range(lights)
+        ],
+        "objects": objects,
+        "render": {"samples_per_pixel": spp, "max_depth": 16, "shadows": True},
+    }
+
+
+def one_tile_scene(renderer, seconds: float) -> dict:
+    """:func:`many_mirrors` with the samples per pixel that make one whole-image tile
+    take about ``seconds`` here (timed at 4 spp)."""
+    from kernels.scene import parse_scene
+
+    probe = parse_scene(many_mirrors(4))
+    renderer.render(probe, tile_rows=256)  # build
+    t0 = time.perf_counter()
+    renderer.render(probe, tile_rows=256)
+    took = time.perf_counter() - t0
+    k = min(16, max(2, math.ceil(math.sqrt(4 * seconds / took))))  # spp is a square k²
+    return many_mirrors(k * k)
+
+
+@pytest.mark.slow
+def test_a_tile_longer_than_the_lease_does_not_lose_the_job(
+    live_store, images, renderer, background
+):
+    """One tile of about 4 s on a 1.5 s lease, a second worker claiming all along: the
+    job is claimed once and succeeds (pyopencl releases the GIL in the kernel wait,
+    so the lease thread runs while the tile is in flight)."""
+    scene = one_tile_scene(renderer, 4.0)
+    height = scene["camera"]["height"]
+    job = submit(live_store, scene, max_attempts=1)
+    counter = TileCounter(renderer)
+    worker = make_worker(live_store, images, counter, tile_rows=height, lease_seconds=1.5)
+    thread = background(worker)
+    wait_for(lambda: live_store.get(job.id).status is JobStatus.RUNNING)
+    t0 = time.monotonic()
+    while thread.is_alive():
+        other = live_store.claim("w-other", 1.5)  # reaps expired leases first
+        assert other is None, f"the job was taken up again after {time.monotonic() - t0:.1f} s"
+        time.sleep(0.2)
+    assert len(counter.tiles) == 1 and time.monotonic() - t0 > 3 * 1.5
+    done = live_store.get(job.id)
+    assert done.status is JobStatus.SUCCEEDED, done.error
+    assert [(c.worker_id, c.outcome) for c in live_store.claims(job.id)] == [
+        ("w-test", "succeeded")
+    ]
+
+
+def test_a_cancel_lands_within_about_one_automatic_tile(
+    live_store, images, renderer, background, slow_scene
+):
+    job = submit(live_store, slow_scene)
+    counter = TileCounter(renderer)
+    thread = background(make_worker(live_store, images, counter))  # automatic tiles
+    wait_for(lambda: counter.tiles)
+    t_cancel = time.monotonic()
+    live_store.cancel(job.id)
+    thread.join(60)
+    took = time.monotonic() - t_cancel
+    # TILE_SECONDS is the target; the machine is shared, so the bound is loose.
+    assert took < 1.5, f"the render went on for {took:.2f} s after the cancel"
+    assert live_store.get(job.id).image_key is None and list(images.keys()) == []

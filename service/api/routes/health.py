@@ -1,4 +1,5 @@
-"""``/healthz``: is the API up, is the job store reachable, is an OpenCL device usable."""
+"""``/healthz``: is the API up, is the job store reachable, is local storage writable,
+is an OpenCL device usable."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
 import service
-from service.api.deps import SettingsDep, StoreDep
+from jobs.storage import storage_problem
+from service.api.deps import ImagesDep, SettingsDep, StoreDep
 
 router = APIRouter(tags=["health"])
 
@@ -48,9 +50,18 @@ def opencl_status(device: str | None) -> dict:
     return status
 
 
+def storage_dirs(data_dir, images) -> list:
+    """The directories this process and its local workers write to: the data
+    directory (the SQLite file), and the image files or this host's image cache."""
+    root = getattr(images, "root", None)
+    if root is None:
+        root = images.cache.root  # DatabaseImageStore: conversions cached here
+    return [data_dir, root]
+
+
 @router.get("/healthz")
-def healthz(settings: SettingsDep, store: StoreDep):
-    """Liveness and readiness: job store, queue depth and OpenCL device."""
+def healthz(settings: SettingsDep, store: StoreDep, images: ImagesDep):
+    """Liveness and readiness: job store, queue depth, storage and OpenCL device."""
     body = {"status": "ok", "version": service.__version__}
     try:
         body["queue_depth"] = store.queue_depth()
@@ -58,5 +69,9 @@ def healthz(settings: SettingsDep, store: StoreDep):
     except Exception as exc:
         body["status"] = "error"
         body["database"] = f"{type(exc).__name__}: {exc}"
+    problem = storage_problem(storage_dirs(settings.data_dir, images))
+    body["storage"] = problem or "ok"
+    if problem is not None:
+        body["status"] = "error"
     body["opencl"] = opencl_status(settings.device)
     return JSONResponse(body, status_code=200 if body["status"] == "ok" else 503)

@@ -1,0 +1,153 @@
+"""Storage faults: a job whose image cannot be stored waits for the disk, no attempt
+burnt; the worker reports itself unhealthy until its storage takes files again.
+
+Tests run as root, where ``chmod`` does not stop a write. A *file* put where the
+images directory was is what breaks writes for root as well: every ``mkdir`` and
+``open`` below it fails with ENOTDIR or EEXIST, as a vanished or unmounted
+directory would; removing the file and putting the directory back mends it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from jobs.models import JobStatus
+from jobs.storage import is_storage_error, storage_problem
+from jobs.worker import Worker
+from tests.jobs.helpers import submit, tiny_scene, wait_for
+
+
+@contextlib.contextmanager
+def broken(directory: Path):
+    """``directory`` replaced by a plain file (unwritable, even for root), then restored."""
+    aside = directory.with_name(directory.name + ".aside")
+    directory.rename(aside)
+    directory.write_bytes(b"not a directory\n")
+    try:
+        yield
+    finally:
+        repair(directory)
+
+
+def repair(directory: Path) -> None:
+    aside = directory.with_name(directory.name + ".aside")
+    if aside.exists():
+        directory.unlink(missing_ok=True)
+        aside.rename(directory)
+
+
+def test_the_probe_names_the_directory_and_the_fault(tmp_path):
+    good = tmp_path / "good"
+    good.mkdir()
+    assert storage_problem([good]) is None
+    assert os.listdir(good) == []  # the probe leaves nothing behind
+    with broken(good):
+        problem = storage_problem([tmp_path, good])
+        assert problem.startswith(f"{good} is not writable")
+        assert is_storage_error(ValueError("exr: cannot open"), [good]) == problem
+    assert is_storage_error(ValueError("exr: bad pixels"), [good]) is None
+    assert is_storage_error(OSError(28, "No space left on device"), [good]) is not None
+    assert "is full" in storage_problem([good], need_bytes=1 << 60)
+
+
+def test_defer_backs_off_without_burning_attempts(store, clock):
+    job = submit(store, max_attempts=1)
+    delays = []
+    for _ in range(3):
+        claim = store.claim("w1", 30)
+        assert claim is not None and claim.job.id == job.id
+        delays.append(store.defer(job.id, claim.attempt, error="disk full", base_seconds=2))
+        waiting = store.get(job.id)
+        assert waiting.status is JobStatus.QUEUED and "disk full" in waiting.error
+        assert store.claim("w1", 30) is None  # backing off
+        clock.advance(delays[-1] - 0.5)
+        assert store.claim("w1", 30) is None
+        clock.advance(0.5)
+    assert delays == [2, 4, 8]
+    claim = store.claim("w1", 30)
+    assert store.complete(job.id, claim.attempt, stats={}, image_key="k")
+    done = store.get(job.id)
+    assert done.status is JobStatus.SUCCEEDED and done.error is None and done.attempts == 4
+    outcomes = [c.outcome for c in store.claims(job.id)]
+    assert outcomes == ["deferred", "deferred", "deferred", "succeeded"]
+    assert store.defer(job.id, claim.attempt, error="late") is None  # fenced
+
+
+def test_defer_caps_the_back_off_and_is_fenced(store, clock):
+    job = submit(store)
+    claim = store.claim("w1", 30)
+    store.cancel(job.id)
+    assert store.defer(job.id, claim.attempt, error="x") is None
+    assert store.get(job.id).status is JobStatus.CANCELLED
+    other = submit(store)
+    for _ in range(4):
+        claim = store.claim("w1", 30)
+        delay = store.defer(other.id, claim.attempt, error="x", base_seconds=1, max_seconds=3)
+        clock.advance(delay)
+    assert delay == 3
+
+
+def test_worker_problem_is_shown_in_the_registry(store):
+    store.register_worker("w1", lease_seconds=30)
+    assert store.workers()[0].to_api()["healthy"] is True
+    store.worker_problem("w1", "/data/images is not writable: Read-only file system")
+    (w,) = store.workers()
+    assert w.to_api()["healthy"] is False and "Read-only" in w.to_api()["problem"]
+    store.worker_problem("w1", None)
+    assert store.workers()[0].problem is None
+
+
+def test_an_unwritable_disk_defers_the_job_and_marks_the_worker(
+    store_url, images, renderer, data_dir
+):
+    from jobs.store import JobStore
+
+    with JobStore(store_url) as live:
+        job = submit(live, tiny_scene(16, 16), max_attempts=1)
+        worker = Worker(
+            live, images, renderer=renderer, worker_id="w-disk", storage_backoff_seconds=0.2
+        )
+        worker._register_or_beat()
+        with broken(images.root):
+            assert worker.run_once()  # rendered, could not store: handed back
+            waiting = live.get(job.id)
+            assert waiting.status is JobStatus.QUEUED and waiting.image_key is None
+            assert waiting.error.startswith("waiting for storage (no attempt used)")
+            assert "not writable" in waiting.error
+            (record,) = live.workers()
+            assert record.problem is not None and not record.to_api()["healthy"]
+            time.sleep(0.25)
+            assert not worker.run_once()  # probes, still broken: claims nothing
+            assert [c.outcome for c in live.claims(job.id)] == ["deferred"]
+        # Mended: the next probe passes, the job runs, with max_attempts=1 still.
+        done = wait_for(lambda: worker.run_once() and live.get(job.id), timeout=10)
+        assert done.status is JobStatus.SUCCEEDED, done.error
+        assert done.error is None and images.exists(done.image_key)
+        assert live.workers()[0].problem is None and worker.storage_problem is None
+        assert [c.outcome for c in live.claims(job.id)] == ["deferred", "succeeded"]
+
+
+def test_a_render_error_still_fails_at_once(store_url, images, renderer, monkeypatch):
+    """Only storage faults wait: an image OpenImageIO refuses on a good disk fails."""
+    from jobs.store import JobStore
+
+    def refuse(*_args, **_kw):
+        raise ValueError("exr: cannot write: bad pixels")
+
+    monkeypatch.setattr(images, "put", refuse)
+    with JobStore(store_url) as live:
+        job = submit(live)
+        assert Worker(live, images, renderer=renderer).run_once()
+        failed = live.get(job.id)
+        assert failed.status is JobStatus.FAILED and "bad pixels" in failed.error
+
+
+@pytest.fixture(autouse=True)
+def _mended(data_dir):
+    yield
+    repair(data_dir / "images")
