@@ -425,6 +425,63 @@ class JobStore:
                 )
         return [r.image_key for r in rows if r.image_key]
 
+    def prune_jobs(self, older_than_seconds: float, *, limit: int = 500) -> list[str]:
+        """Delete up to ``limit`` finished jobs (succeeded, failed, cancelled) that
+        finished at least ``older_than_seconds`` ago, with their claims and stored
+        images; return the image keys they pointed at (for the caller to delete
+        image files). ``get`` then raises :class:`JobNotFound`."""
+        cutoff = self.now() - timedelta(seconds=older_than_seconds)
+        return self._retrying(lambda _: self._prune_jobs(cutoff, limit))
+
+    def _prune_jobs(self, cutoff: datetime, limit: int) -> list[str]:
+        from jobs.schema import images as images_t
+
+        finished = [s.value for s in FINISHED]
+        with self._write() as conn:
+            rows = conn.execute(
+                self.backend.lock_rows(
+                    sa.select(jobs_t.c.id, jobs_t.c.image_key)
+                    .where(jobs_t.c.status.in_(finished), jobs_t.c.finished_at <= cutoff)
+                    .order_by(jobs_t.c.finished_at)
+                    .limit(limit)
+                )
+            ).all()
+            ids = [r.id for r in rows]
+            if ids:
+                conn.execute(claims_t.delete().where(claims_t.c.job_id.in_(ids)))
+                conn.execute(images_t.delete().where(images_t.c.job_id.in_(ids)))
+                conn.execute(jobs_t.delete().where(jobs_t.c.id.in_(ids)))
+        return [r.image_key for r in rows if r.image_key]
+
+    def drop_scenes(self, older_than_seconds: float, *, limit: int = 500) -> int:
+        """Replace by ``{}`` the stored scene of up to ``limit`` succeeded jobs that
+        finished at least ``older_than_seconds`` ago (nothing reads it again: a
+        succeeded job is never rendered again); how many. A big inline mesh is
+        most of a job row."""
+        cutoff = self.now() - timedelta(seconds=older_than_seconds)
+        return self._retrying(lambda _: self._drop_scenes(cutoff, limit))
+
+    def _drop_scenes(self, cutoff: datetime, limit: int) -> int:
+        with self._write() as conn:
+            ids = (
+                conn.execute(
+                    self.backend.lock_rows(
+                        sa.select(jobs_t.c.id)
+                        .where(
+                            jobs_t.c.status == JobStatus.SUCCEEDED.value,
+                            jobs_t.c.finished_at <= cutoff,
+                            sa.cast(jobs_t.c.scene, sa.Text) != "{}",
+                        )
+                        .limit(limit)
+                    )
+                )
+                .scalars()
+                .all()
+            )
+            if ids:
+                conn.execute(jobs_t.update().where(jobs_t.c.id.in_(ids)).values(scene={}))
+        return len(ids)
+
     # -- the worker side ---------------------------------------------------------
 
     def claim(self, worker_id: str, lease_seconds: float) -> Claim | None:

@@ -45,14 +45,9 @@ import uuid
 from sqlalchemy.exc import SQLAlchemyError
 
 from jobs.heartbeat import LeaseKeeper
-from jobs.images import (
-    DatabaseImageStore,
-    ImageStore,
-    NotOwned,
-    open_image_store,
-    parse_image_key,
-)
-from jobs.models import Claim, JobNotFound
+from jobs.images import ImageStore, NotOwned, open_image_store
+from jobs.models import Claim
+from jobs.retention import sweep_images
 from jobs.storage import image_dirs, is_storage_error, storage_problem
 from jobs.store import JobStore
 from kernels.render import RenderCancelled, Renderer, RenderError
@@ -87,7 +82,6 @@ class Worker:
         idle_poll_seconds: float | None = None,
         storage_backoff_seconds: float = 1.0,
         max_storage_backoff_seconds: float = 300.0,
-        job_retention_seconds: float | None = None,
     ):
         """``heartbeat_seconds``: how often the lease thread looks at the job while
         it renders (default ``min(0.25, lease_seconds / 4)``): a heartbeat write
@@ -95,10 +89,9 @@ class Worker:
         ownership read. ``storage_backoff_seconds``: after a storage fault the job
         waits this long, doubling with each fault up to
         ``max_storage_backoff_seconds``; the worker probes its storage as often.
-        ``image_ttl_seconds``: when set, the idle worker expires finished images
-        that old (and deletes orphans) every ``sweep_seconds``; with
-        ``job_retention_seconds`` too, it also prunes old finished jobs
-        (:func:`sweep_images`).
+        ``image_ttl_seconds``: when set, the idle worker runs the housekeeping
+        pass (:func:`jobs.retention.sweep_images`: expired images, orphans, old
+        jobs) every ``sweep_seconds``.
         ``renderer``: use this one instead of opening ``device``.
         ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
         worker looks for work it was not told about (default ``max(2, poll_seconds)``)."""
@@ -118,7 +111,6 @@ class Worker:
         self.shutdown_grace = float(shutdown_grace)
         self.image_ttl_seconds = image_ttl_seconds
         self.sweep_seconds = sweep_seconds
-        self.job_retention_seconds = job_retention_seconds
         self.storage_backoff_seconds = float(storage_backoff_seconds)
         self.max_storage_backoff_seconds = float(max_storage_backoff_seconds)
         self.storage_problem: str | None = None  # set while storage is faulty
@@ -447,45 +439,6 @@ class Worker:
             sweep_images(self.store, self.images, self.image_ttl_seconds)
         except Exception:  # housekeeping must not stop the worker
             log.exception("worker %s: image sweep failed", self.worker_id)
-
-
-def sweep_images(
-    store: JobStore,
-    images: ImageStore | DatabaseImageStore,
-    older_than_seconds: float,
-    *,
-    orphan_grace: float = 3600,
-) -> int:
-    """Expire finished images older than ``older_than_seconds`` and delete their
-    files; also delete files no job points at (an attempt that wrote its image and
-    then lost its lease) once they are ``orphan_grace`` seconds old. Returns how
-    many image directories were deleted."""
-    deleted = 0
-    for key in store.expire_images(older_than_seconds):
-        images.delete(key)
-        deleted += 1
-    cutoff = time.time() - orphan_grace
-    if isinstance(images, DatabaseImageStore):  # the same test, in one query
-        for key in images.orphans(cutoff):
-            images.delete(key)
-            deleted += 1
-        images.prune_cache()  # this host's copies of images deleted elsewhere
-        return deleted
-    for key in list(images.keys()):
-        job_id, _ = parse_image_key(key)
-        try:
-            job = store.get(job_id)
-        except JobNotFound:
-            job = None
-        if job is not None and job.image_key == key and not job.expired:
-            continue  # the job's image
-        # The grace covers a worker between writing its image and completing.
-        created = images.created(key)
-        if created is None or created > cutoff:
-            continue
-        images.delete(key)
-        deleted += 1
-    return deleted
 
 
 def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
