@@ -456,9 +456,28 @@ def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
     if store is None:
         return
     try:
-        Worker(store, open_image_store(store, data_dir), **kw).run_forever(stop)
+        images = _open_images(store, data_dir, stop)
+        if images is not None:
+            Worker(store, images, **kw).run_forever(stop)
     finally:
         store.close()
+
+
+def _open_images(store: JobStore, data_dir: str, stop=None):
+    """``open_image_store``, waiting (no job claimed) while the data directory cannot
+    be written (a volume not mounted yet, a file in the way): a storage fault is the
+    host's, so the worker waits instead of exiting. None if ``stop`` was set."""
+    delay = 1.0
+    while True:
+        try:
+            return open_image_store(store, data_dir)
+        except OSError as exc:
+            log.warning("cannot open the image store (%s); again in %.0f s", exc, delay)
+            if stop is not None and stop.wait(delay):
+                return None
+            if stop is None:
+                time.sleep(delay)
+            delay = min(delay * 2, 30.0)
 
 
 def _open_store(database_url: str, stop=None, wait_seconds: float = 120.0) -> JobStore | None:

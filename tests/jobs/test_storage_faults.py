@@ -147,6 +147,26 @@ def test_a_render_error_still_fails_at_once(store_url, images, renderer, monkeyp
         assert failed.status is JobStatus.FAILED and "bad pixels" in failed.error
 
 
+def test_a_worker_starting_on_broken_storage_waits_for_it(data_dir):
+    """SQLite: the images are files in the data directory."""
+    import threading
+
+    from jobs.store import JobStore
+    from jobs.worker import _open_images
+
+    data_dir.mkdir(parents=True, exist_ok=True)
+    (data_dir / "images").mkdir()
+    with JobStore(f"sqlite:///{data_dir}/jobs.db") as live, broken(data_dir / "images"):
+        got, stop = [], threading.Event()
+        thread = threading.Thread(target=lambda: got.append(_open_images(live, data_dir, stop)))
+        thread.start()
+        time.sleep(0.3)
+        assert thread.is_alive()  # waiting, not crashed
+        repair(data_dir / "images")
+        thread.join(10)
+        assert got and got[0] is not None and got[0].root == data_dir / "images"
+
+
 @pytest.fixture(autouse=True)
 def _mended(data_dir):
     yield
