@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import random
 import threading
 import time
 
@@ -11,6 +10,7 @@ import numpy as np
 import pytest
 from sqlalchemy.exc import OperationalError
 
+from benchmarks.long_tiles import many_mirrors
 from jobs.heartbeat import LeaseKeeper
 from jobs.models import JobStatus
 from jobs.store import JobStore
@@ -292,40 +292,8 @@ def test_the_lease_thread_notices_a_cancel_at_once(live_store):
         assert k.lost.wait(2.0)
 
 
-def many_mirrors(spp: int, size: int = 256, spheres: int = 300, lights: int = 16) -> dict:
-    """The scene of the bug report: 300 reflective spheres, 16 lights, depth 16
-    (seeded, so every run renders the same one)."""
-    rng = random.Random(9)
-    objects = [
-        {
-            "type": "sphere",
-            "center": [rng.uniform(-4, 4), rng.uniform(-3, 3), rng.uniform(-6, 0)],
-            "radius": rng.uniform(0.2, 0.6),
-            "material": "chrome",
-        }
-        for _ in range(spheres)
-    ]
-    objects.append(
-        {"type": "plane", "point": [0, -3.5, 0], "normal": [0, 1, 0], "material": "chrome"}
-    )
-    return {
-        "version": 1,
-        "camera": {"position": [0, 0, 8], "look_at": [0, 0, -2], "width": size, "height": size},
-        "lights": [
-            {
-                "type": "point",
-                "position": [rng.uniform(-6, 6), 6, rng.uniform(-4, 6)],
-                "intensity": 0.1,
-            }
-            for _ in range(lights)
-        ],
-        "objects": objects,
-        "render": {"samples_per_pixel": spp, "max_depth": 16, "shadows": True},
-    }
-
-
 def one_tile_scene(renderer, seconds: float) -> dict:
-    """:func:`many_mirrors` with the samples per pixel that make one whole-image tile
+    """The bug report's scene (``benchmarks/long_tiles.py``) with the samples per pixel that make one whole-image tile
     take about ``seconds`` here (timed at 4 spp)."""
     from kernels.scene import parse_scene
 
