@@ -666,16 +666,18 @@ class JobStore:
     def release(self, job_id: str, attempt: int) -> bool:
         """running -> queued (a worker shutting down): another worker takes it up.
         Does not count against ``max_attempts`` (see the module docstring)."""
-        return self._finish(
-            job_id,
-            attempt,
-            "released",
-            status=_Q,
-            releases=jobs_t.c.releases + 1,
-            worker_id=None,
-            started_at=None,
-            progress=0.0,
-        )
+        return self._finish(job_id, attempt, "released", **self._requeued())
+
+    @staticmethod
+    def _requeued() -> dict:
+        """A job's values when its claim is handed back without using an attempt."""
+        return {
+            "status": _Q,
+            "releases": jobs_t.c.releases + 1,
+            "worker_id": None,
+            "started_at": None,
+            "progress": 0.0,
+        }
 
     def defer(
         self,
@@ -702,11 +704,7 @@ class JobStore:
             job_id,
             attempt,
             "deferred",
-            status=_Q,
-            releases=jobs_t.c.releases + 1,
-            worker_id=None,
-            started_at=None,
-            progress=0.0,
+            **self._requeued(),
             error=error,
             not_before=self.now() + timedelta(seconds=delay),
         )

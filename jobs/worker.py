@@ -467,34 +467,37 @@ def _open_images(store: JobStore, data_dir: str, stop=None):
     """``open_image_store``, waiting (no job claimed) while the data directory cannot
     be written (a volume not mounted yet, a file in the way): a storage fault is the
     host's, so the worker waits instead of exiting. None if ``stop`` was set."""
-    delay = 1.0
-    while True:
-        try:
-            return open_image_store(store, data_dir)
-        except OSError as exc:
-            log.warning("cannot open the image store (%s); again in %.0f s", exc, delay)
-            if stop is not None and stop.wait(delay):
-                return None
-            if stop is None:
-                time.sleep(delay)
-            delay = min(delay * 2, 30.0)
+    return _keep_trying(
+        "the image store", lambda: open_image_store(store, data_dir), OSError, stop,
+        first=1.0, cap=30.0,
+    )  # fmt: skip
 
 
 def _open_store(database_url: str, stop=None, wait_seconds: float = 120.0) -> JobStore | None:
     """Open (and migrate) the job store, waiting up to ``wait_seconds`` for a database
     that is not up yet (a worker started beside a PostgreSQL that is starting or
     restarting). None if ``stop`` was set meanwhile."""
-    deadline = time.monotonic() + wait_seconds
-    delay = 0.5
+    return _keep_trying(
+        "the job store", lambda: JobStore(database_url), SQLAlchemyError, stop,
+        first=0.5, cap=5.0, wait_seconds=wait_seconds,
+    )  # fmt: skip
+
+
+def _keep_trying(what, open_fn, errors, stop, *, first, cap, wait_seconds=None):
+    """``open_fn()``, again after ``errors`` with a doubling delay (``first`` up to
+    ``cap`` s), for up to ``wait_seconds`` (None: forever; then the error is raised).
+    None if ``stop`` (an event) was set meanwhile."""
+    deadline = None if wait_seconds is None else time.monotonic() + wait_seconds
+    delay = first
     while True:
         try:
-            return JobStore(database_url)
-        except SQLAlchemyError as exc:
-            if time.monotonic() + delay > deadline:
+            return open_fn()
+        except errors as exc:
+            if deadline is not None and time.monotonic() + delay > deadline:
                 raise
-            log.warning("cannot open the job store (%s); again in %.1f s", exc, delay)
+            log.warning("cannot open %s (%s); again in %.1f s", what, exc, delay)
             if stop is not None and stop.wait(delay):
                 return None
             if stop is None:
                 time.sleep(delay)
-            delay = min(delay * 2, 5.0)
+            delay = min(delay * 2, cap)
