@@ -83,23 +83,6 @@ class Job:
     def finished(self) -> bool:
         return self.status in FINISHED
 
-    def to_api(self) -> dict:
-        """The job as ``shared/spec/api.md`` shows it."""
-        base = f"/v1/jobs/{self.id}"
-        return {
-            "id": self.id,
-            "status": self.status.value,
-            "progress": self.progress,
-            "priority": self.priority,
-            "created_at": iso_utc(self.created_at),
-            "started_at": iso_utc(self.started_at),
-            "finished_at": iso_utc(self.finished_at),
-            "attempts": self.attempts,
-            "error": self.error,
-            "stats": self.stats,
-            "links": {"self": base, "image": f"{base}/image"},
-        }
-
 
 @dataclass(frozen=True)
 class Claim:
@@ -138,18 +121,3 @@ class WorkerRecord:
     """active, lost (silent for longer than its lease) or stopped (cleanly)."""
     problem: str | None = None
     """Why the worker is unhealthy (e.g. its storage is not writable); None if healthy."""
-
-    def to_api(self) -> dict:
-        return {
-            "id": self.id,
-            "host": self.host,
-            "pid": self.pid,
-            "device": self.device,
-            "state": self.state,
-            "healthy": self.problem is None,
-            "problem": self.problem,
-            "current_job": self.current_job,
-            "jobs_done": self.jobs_done,
-            "started_at": iso_utc(self.started_at),
-            "last_heartbeat": iso_utc(self.last_heartbeat),
-        }

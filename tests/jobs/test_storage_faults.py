@@ -94,10 +94,10 @@ def test_defer_caps_the_back_off_and_is_fenced(store, clock):
 
 def test_worker_problem_is_shown_in_the_registry(store):
     store.register_worker("w1", lease_seconds=30)
-    assert store.workers()[0].to_api()["healthy"] is True
+    assert store.workers()[0].problem is None
     store.worker_problem("w1", "/data/images is not writable: Read-only file system")
     (w,) = store.workers()
-    assert w.to_api()["healthy"] is False and "Read-only" in w.to_api()["problem"]
+    assert "Read-only" in w.problem
     store.worker_problem("w1", None)
     assert store.workers()[0].problem is None
 
@@ -120,7 +120,7 @@ def test_an_unwritable_disk_defers_the_job_and_marks_the_worker(
             assert waiting.error.startswith("waiting for storage (no attempt used)")
             assert "not writable" in waiting.error
             (record,) = live.workers()
-            assert record.problem is not None and not record.to_api()["healthy"]
+            assert "not writable" in record.problem
             time.sleep(0.25)
             assert not worker.run_once()  # probes, still broken: claims nothing
             assert [c.outcome for c in live.claims(job.id)] == ["deferred"]

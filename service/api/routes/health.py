@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 import service
 from jobs.storage import storage_problem
 from service.api.deps import ImagesDep, SettingsDep, StoreDep
+from service.schemas import HealthOut
 
 router = APIRouter(tags=["health"])
 
@@ -59,7 +60,7 @@ def storage_dirs(data_dir, images) -> list:
     return [data_dir, root]
 
 
-@router.get("/healthz")
+@router.get("/healthz", response_model=HealthOut, responses={503: {"model": HealthOut}})
 def healthz(settings: SettingsDep, store: StoreDep, images: ImagesDep):
     """Liveness and readiness: job store, queue depth, storage and OpenCL device."""
     body = {"status": "ok", "version": service.__version__}
