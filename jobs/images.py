@@ -170,7 +170,9 @@ class ImageStore:
         except (OSError, ValueError):
             if not master.exists():  # deleted while converting
                 raise FileNotFoundError(master) from None
-            raise
+            # The cache cannot be written (a read-only or full disk): serve the
+            # conversion uncached (one that fails by itself raises here).
+            return encode_image(pixels, format, metadata=metadata)
         return cached.read_bytes()
 
     def delete(self, image_key: str) -> None:
@@ -278,7 +280,6 @@ class DatabaseImageStore:
         with contextlib.suppress(FileNotFoundError):
             return (directory / name).read_bytes()
         master = self._master(image_key)
-        directory.mkdir(parents=True, exist_ok=True)
         if format == "exr":
             data = master
         else:
@@ -287,10 +288,11 @@ class DatabaseImageStore:
             data = encode_image(pixels, format, metadata=metadata)
         tmp = directory / f".{name}.{uuid.uuid4().hex}"
         try:
+            directory.mkdir(parents=True, exist_ok=True)
             tmp.write_bytes(data)
             os.link(tmp, directory / name)
-        except FileExistsError:
-            pass  # a concurrent request cached it first: same bytes
+        except OSError:
+            pass  # cached first by a concurrent request, or a read-only or full disk
         finally:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)

@@ -167,6 +167,45 @@ def test_a_worker_starting_on_broken_storage_waits_for_it(data_dir):
         assert got and got[0] is not None and got[0].root == data_dir / "images"
 
 
+@contextlib.contextmanager
+def immutable(directory: Path):
+    """``chattr +i``: no new entries in ``directory``, for root too (ext4, xfs, btrfs;
+    where the file system has no such flag the test is skipped, saying so)."""
+    import subprocess
+
+    done = subprocess.run(["chattr", "+i", str(directory)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"chattr +i does not work here: {done.stderr.strip()}")
+    try:
+        yield
+    finally:
+        subprocess.run(["chattr", "-i", str(directory)], check=True)
+
+
+def test_a_conversion_is_served_uncached_when_the_cache_cannot_be_written(worker_images):
+    """SQLite: the cache is the image's own directory; PostgreSQL: this host's
+    image-cache directory. Either way the PNG comes back, just not cached."""
+    import numpy as np
+
+    from kernels.image import read_image
+
+    image = np.full((4, 6, 3), 0.5, np.float32)
+    store = getattr(worker_images, "store", None)
+    if store is not None:  # the database store writes only for a running attempt
+        job = submit(store)
+        claim = store.claim("w1", 30)
+        key = worker_images.put(job.id, claim.attempt, image, {})
+    else:
+        key = worker_images.put("ab" + "0" * 30, 1, image, {})
+    cache_root = getattr(worker_images, "root", None) or worker_images.cache.root
+    target = worker_images._dir(key) if store is None else cache_root
+    with immutable(target):
+        png = worker_images.get_bytes(key, "png")
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+        assert read_image(png, "png")[0].shape == (4, 6, 3)
+    assert not any(p.name.startswith("image.") for p in cache_root.rglob("*")), "cached"
+
+
 @pytest.fixture(autouse=True)
 def _mended(data_dir):
     yield
