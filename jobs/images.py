@@ -48,6 +48,7 @@ import contextlib
 import os
 import re
 import shutil
+import tempfile
 from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
@@ -169,6 +170,16 @@ def _convert(master: Path, format: str, max_pixels: int) -> bytes:
     return encode_image(pixels, format, metadata=metadata)
 
 
+def _convert_bytes(master: bytes, format: str, max_pixels: int) -> bytes:
+    """An EXR master given as bytes, encoded as ``format`` (as :func:`_convert`)."""
+    if format == "exr":
+        return master
+    with tempfile.TemporaryDirectory(prefix="brass-convert-") as tmp:
+        path = Path(tmp) / MASTER
+        path.write_bytes(master)
+        return _convert(path, format, max_pixels)
+
+
 class FileImageStore:
     """Images as files under ``<data_dir>/images``."""
 
@@ -231,8 +242,10 @@ class FileImageStore:
             atomic_write(cached, data, once=True, durable=False)
         except FileExistsError:
             pass  # a concurrent request converted it first: same bytes
-        except FileNotFoundError:
-            raise FileNotFoundError(master) from None  # deleted while converting
+        except OSError:
+            if not master.exists():  # deleted while converting
+                raise FileNotFoundError(master) from None
+            # The cache cannot be written (a read-only or full disk): serve it uncached.
         return data
 
     def delete(self, image_key: str) -> None:
@@ -345,7 +358,13 @@ class DatabaseImageStore:
 
         format = normalize_format(format)
         if not self.cache.exists(image_key):  # checks the key
-            self.cache.put_master(image_key, self.master(image_key))
+            master = self.master(image_key)
+            try:
+                self.cache.put_master(image_key, master)
+            except OSError:
+                # This host's cache cannot be written (a read-only or full disk):
+                # convert a private temporary copy, uncached.
+                return _convert_bytes(master, format, max_pixels)
         return self.cache.get_bytes(image_key, format, max_pixels=max_pixels)
 
     def master(self, image_key: str) -> bytes:

@@ -42,6 +42,15 @@ __all__ = ["Leases", "end_claim", "owned"]
 
 _Q, _R = JobStatus.QUEUED.value, JobStatus.RUNNING.value
 
+_REQUEUED = {
+    "status": _Q,
+    "releases": jobs_t.c.releases + 1,
+    "worker_id": None,
+    "started_at": None,
+    "progress": 0.0,
+}
+"""A job's values when its claim is handed back without using an attempt."""
+
 
 def owned(job_id: str, attempt: int):
     """The WHERE clause every fenced write carries."""
@@ -84,7 +93,10 @@ class Leases:
             seq = conn.execute(
                 self.db.backend.lock_rows(
                     sa.select(jobs_t.c.seq)
-                    .where(jobs_t.c.status == _Q)
+                    .where(
+                        jobs_t.c.status == _Q,
+                        sa.or_(jobs_t.c.not_before.is_(None), jobs_t.c.not_before <= now),
+                    )
                     .order_by(jobs_t.c.priority.desc(), jobs_t.c.seq)
                     .limit(1)
                 )
@@ -152,14 +164,17 @@ class Leases:
             )
         return True
 
-    def finish(self, job_id: str, attempt: int, outcome: str, **values) -> bool:
-        """End ``attempt``'s claim with ``outcome`` and set ``values``, fenced. A retry
-        that finds the claim already ended with ``outcome`` (the first try's commit
-        went through) reports success."""
+    def finish(
+        self, job_id: str, attempt: int, outcome: str, *, wait_seconds: float = 0.0, **values
+    ) -> bool:
+        """End ``attempt``'s claim with ``outcome`` and set ``values``, fenced; with
+        ``wait_seconds`` the job is not claimable until that long after the write
+        (the database's clock). A retry that finds the claim already ended with
+        ``outcome`` (the first try's commit went through) reports success."""
         return self.db.run(
             lambda retrying: (
                 (retrying and self._claim_outcome(job_id, attempt) == outcome)
-                or self._finish_once(job_id, attempt, outcome, values)
+                or self._finish_once(job_id, attempt, outcome, values, wait_seconds)
             )
         )
 
@@ -171,13 +186,17 @@ class Leases:
                 )
             ).scalar()
 
-    def _finish_once(self, job_id: str, attempt: int, outcome: str, values: dict) -> bool:
+    def _finish_once(
+        self, job_id: str, attempt: int, outcome: str, values: dict, wait_seconds: float
+    ) -> bool:
         with self.db.write() as conn:
             if not _lock_owned(conn, job_id, attempt):
                 return False
             now = self.db.now(conn)
             if outcome in ("succeeded", "failed"):
                 values = {**values, "finished_at": now}
+            if wait_seconds > 0:
+                values = {**values, "not_before": now + timedelta(seconds=wait_seconds)}
             conn.execute(
                 jobs_t.update()
                 .where(owned(job_id, attempt))
@@ -209,16 +228,33 @@ class Leases:
     def release(self, job_id: str, attempt: int) -> bool:
         """running -> queued (a worker shutting down): another worker takes it up.
         Does not count against ``max_attempts``."""
-        return self.finish(
-            job_id,
-            attempt,
-            "released",
-            status=_Q,
-            releases=jobs_t.c.releases + 1,
-            worker_id=None,
-            started_at=None,
-            progress=0.0,
+        return self.finish(job_id, attempt, "released", **_REQUEUED)
+
+    def defer(
+        self,
+        job_id: str,
+        attempt: int,
+        *,
+        error: str,
+        base_seconds: float = 1.0,
+        max_seconds: float = 300.0,
+    ) -> float | None:
+        """running -> queued, not claimable for a back-off delay: the worker could not
+        store the image (a storage fault, not the job's). Like :meth:`release` it does
+        not count against ``max_attempts``; ``error`` says why it waits. The delay
+        doubles with each deferral of the job, from ``base_seconds`` up to
+        ``max_seconds``. Returns the delay, or None if ``attempt`` no longer holds
+        the job."""
+        earlier = self.db.all(
+            sa.select(sa.func.count())
+            .select_from(claims_t)
+            .where(claims_t.c.job_id == job_id, claims_t.c.outcome == "deferred")
+        )[0][0]
+        delay = min(float(max_seconds), float(base_seconds) * 2.0 ** min(earlier, 30))
+        deferred = self.finish(
+            job_id, attempt, "deferred", wait_seconds=delay, **_REQUEUED, error=error
         )
+        return delay if deferred else None
 
     def reap_expired(self) -> int:
         """Take up every running job whose lease has run out: back to queued, or

@@ -129,3 +129,5 @@ class WorkerRecord:
     jobs_done: int
     state: str
     """active, lost (silent for longer than its lease) or stopped (cleanly)."""
+    problem: str | None = None
+    """Why the worker is unhealthy (e.g. its storage is not writable); None if healthy."""

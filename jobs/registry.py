@@ -98,6 +98,7 @@ class Registry:
             "device": device,
             "current_job": None,
             "jobs_done": 0,
+            "problem": None,
         }
 
         def register(_):
@@ -125,6 +126,17 @@ class Registry:
                 ).rowcount
 
         return self.db.run(beat) == 1
+
+    def worker_problem(self, worker_id: str, problem: str | None) -> None:
+        """Record why ``worker_id`` is unhealthy (None: healthy again)."""
+
+        def note(_):
+            with self.db.write() as conn:
+                conn.execute(
+                    workers_t.update().where(workers_t.c.id == worker_id).values(problem=problem)
+                )
+
+        self.db.run(note)
 
     def worker_stopped(self, worker_id: str) -> None:
         """``worker_id`` stopped cleanly (its job was finished or handed back)."""

@@ -9,7 +9,7 @@ run-with-retry):
   worker side);
 * :mod:`jobs.registry` — the worker registry;
 * :mod:`jobs.wakeups` — waking idle workers (LISTEN/NOTIFY, wake-up sockets);
-* :mod:`jobs.housekeeping` — image expiry (and the image sweep);
+* :mod:`jobs.housekeeping` — image expiry, the image sweep and job retention;
 * :mod:`jobs.migrate` — the Alembic plumbing, run from the constructor.
 
 Each method keeps the contract its module's docstring states; what differs per
@@ -95,6 +95,14 @@ class JobStore:
         """See :func:`jobs.housekeeping.expire_images`."""
         return housekeeping.expire_images(self.db, older_than_seconds)
 
+    def prune_jobs(self, older_than_seconds: float, *, limit: int = 500) -> list[str]:
+        """See :func:`jobs.housekeeping.prune_jobs`."""
+        return housekeeping.prune_jobs(self.db, older_than_seconds, limit=limit)
+
+    def drop_scenes(self, older_than_seconds: float, *, limit: int = 500) -> int:
+        """See :func:`jobs.housekeeping.drop_scenes`."""
+        return housekeeping.drop_scenes(self.db, older_than_seconds, limit=limit)
+
     @property
     def notifies(self) -> bool:
         """Does :meth:`wait_for_work` wake on new work (else an idle worker must poll)?"""
@@ -114,6 +122,7 @@ class JobStore:
     complete = _forward("leases", Leases, "complete")
     fail = _forward("leases", Leases, "fail")
     release = _forward("leases", Leases, "release")
+    defer = _forward("leases", Leases, "defer")
     reap_expired = _forward("leases", Leases, "reap_expired")
     claims = _forward("leases", Leases, "claims")
     wait_for_work = _forward("wakeups", Wakeups, "wait_for_work")
@@ -121,5 +130,6 @@ class JobStore:
     register_worker = _forward("registry", Registry, "register_worker")
     worker_heartbeat = _forward("registry", Registry, "worker_heartbeat")
     worker_stopped = _forward("registry", Registry, "worker_stopped")
+    worker_problem = _forward("registry", Registry, "worker_problem")
     workers = _forward("registry", Registry, "workers")
     forget_workers = _forward("registry", Registry, "forget_workers")

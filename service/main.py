@@ -40,7 +40,13 @@ async def _expiry_loop(app: FastAPI) -> None:
     while True:
         try:
             deleted = await run_in_threadpool(
-                sweep_images, app.state.store, app.state.images, settings.image_ttl_seconds
+                lambda: sweep_images(
+                    app.state.store,
+                    app.state.images,
+                    settings.image_ttl_seconds,
+                    job_retention_seconds=settings.job_retention_seconds,
+                    scene_retention_seconds=settings.scene_retention_seconds,
+                )
             )
             if deleted:
                 log.info("deleted %d expired or orphaned image(s)", deleted)

@@ -118,6 +118,8 @@ class WorkerOut(BaseModel):
     state: Literal["active", "lost", "stopped"] = Field(
         description="lost: silent for longer than its lease (its job is taken up again)"
     )
+    healthy: bool = Field(description="false while its storage is not writable")
+    problem: str | None = Field(description="why it is unhealthy (its storage), if it is")
     current_job: str | None = Field(description="the job it is rendering, if any")
     jobs_done: int = Field(description="jobs it has rendered to success")
     started_at: str
@@ -127,6 +129,7 @@ class WorkerOut(BaseModel):
     def from_record(cls, w: WorkerRecord) -> WorkerOut:
         data = dataclasses.asdict(w)
         data.update(started_at=iso_utc(w.started_at), last_heartbeat=iso_utc(w.last_heartbeat))
+        data["healthy"] = w.problem is None
         return cls.model_validate(data)
 
 
@@ -135,7 +138,8 @@ class WorkerList(BaseModel):
 
 
 class HealthOut(BaseModel):
-    """``GET /healthz``: 200 when the job store answers, 503 (the same shape) when not."""
+    """``GET /healthz``: 200 when the job store answers and local storage is writable,
+    503 (the same shape) when not."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -144,6 +148,9 @@ class HealthOut(BaseModel):
     database: str = Field(description="ok, or the error the job store raised")
     queue_depth: int | None = None
     opencl: dict = Field(description="usable (bool), devices, device_setting, error")
+    storage: str = Field(
+        "ok", description="ok, or which directory is not writable or full (then 503)"
+    )
 
 
 class FieldErrorOut(BaseModel):

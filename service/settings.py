@@ -25,6 +25,7 @@ from typing import Annotated
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from jobs.housekeeping import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
 from jobs.images import MAX_CONVERT_PIXELS
 from kernels.scene import SceneLimits
 
@@ -109,6 +110,23 @@ class Settings(BaseSettings):
     )
     expiry_interval_seconds: Annotated[float, Field(gt=0)] = Field(
         60.0, description="how often the API process looks for expired images"
+    )
+    job_retention_seconds: Annotated[float, Field(gt=0)] | None = Field(
+        JOB_RETENTION_SECONDS,
+        description="finished jobs are deleted this long after they finished (then 404); "
+        "null keeps them",
+    )
+    scene_retention_seconds: Annotated[float, Field(gt=0)] | None = Field(
+        SCENE_RETENTION_SECONDS,
+        description="a succeeded job's stored scene is dropped this long after it finished",
+    )
+    storage_backoff_seconds: Annotated[float, Field(gt=0)] = Field(
+        1.0,
+        description="after a storage fault a job waits this long before it is claimed "
+        "again, doubling with each fault",
+    )
+    max_storage_backoff_seconds: Annotated[float, Field(gt=0)] = Field(
+        300.0, description="the longest a job waits after storage faults"
     )
 
     # --- limits
@@ -241,6 +259,8 @@ class Settings(BaseSettings):
             "limits": self.scene_limits,
             "tile_rows": self.tile_rows,
             "shutdown_grace": self.shutdown_grace_seconds,
+            "storage_backoff_seconds": self.storage_backoff_seconds,
+            "max_storage_backoff_seconds": self.max_storage_backoff_seconds,
         }
 
     def worker_environment(self) -> dict[str, str]:
