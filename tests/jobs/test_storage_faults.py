@@ -18,6 +18,7 @@ import pytest
 
 from jobs.models import JobStatus
 from jobs.storage import is_storage_error, storage_problem
+from jobs.store import JobStore
 from jobs.worker import Worker
 from tests.jobs.helpers import submit, tiny_scene, wait_for
 
@@ -182,23 +183,25 @@ def immutable(directory: Path):
         subprocess.run(["chattr", "-i", str(directory)], check=True)
 
 
-def test_a_conversion_is_served_uncached_when_the_cache_cannot_be_written(worker_images):
+def test_a_conversion_is_served_uncached_when_the_cache_cannot_be_written(worker_images, store_url):
     """SQLite: the cache is the image's own directory; PostgreSQL: this host's
     image-cache directory. Either way the PNG comes back, just not cached."""
     import numpy as np
 
+    from jobs.images import DatabaseImageStore
     from kernels.image import read_image
 
     image = np.full((4, 6, 3), 0.5, np.float32)
-    store = getattr(worker_images, "store", None)
-    if store is not None:  # the database store writes only for a running attempt
-        job = submit(store)
-        claim = store.claim("w1", 30)
-        key = worker_images.put(job.id, claim.attempt, image, {})
+    in_database = isinstance(worker_images, DatabaseImageStore)
+    if in_database:  # the database store writes only for a running attempt
+        with JobStore(store_url) as store:
+            job = submit(store)
+            claim = store.claim("w1", 30)
+            key = worker_images.put(job.id, claim.attempt, image, {})
     else:
         key = worker_images.put("ab" + "0" * 30, 1, image, {})
-    cache_root = getattr(worker_images, "root", None) or worker_images.cache.root
-    target = worker_images._dir(key) if store is None else cache_root
+    cache_root = worker_images.cache.root if in_database else worker_images.root
+    target = cache_root if in_database else worker_images._dir(key)
     with immutable(target):
         png = worker_images.get_bytes(key, "png")
         assert png[:8] == b"\x89PNG\r\n\x1a\n"
