@@ -1,0 +1,314 @@
+"""``brass.Client``: the Brass HTTP API (shared/spec/api.md) from Python.
+
+::
+
+    with brass.Client("http://127.0.0.1:8000", token) as client:
+        job = client.submit("scene.json").wait(timeout=60, progress=print)
+        Path("out.png").write_bytes(job.image("png"))
+
+Results are the service's own response models (``service.schemas.JobOut``,
+``WorkerOut``: pydantic, no FastAPI), so a change of the contract shows up here as
+a validation error, not as a missing key later. Every request has a timeout; a 429
+or 503 is retried after its ``Retry-After`` (bounded: ``retry_budget`` seconds in
+all), other errors raise the typed errors of :mod:`brass.errors`.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import json
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from brass.errors import Unreachable, Unsupported, WaitTimeout, api_error
+from service.schemas import JobOut, WorkerOut
+
+__all__ = ["Client", "Job", "JobPage"]
+
+FINISHED = ("succeeded", "failed", "cancelled")
+RETRY_STATUSES = (429, 503)
+
+
+class Job:
+    """A job on a server: its last known state (``info``, a ``JobOut``) and its actions.
+
+    ``id``, ``status``, ``progress``, ``error`` and ``stats`` read ``info``;
+    :meth:`refresh` fetches it again."""
+
+    def __init__(self, client: Client, info: JobOut):
+        self.client = client
+        self.info = info
+
+    id = property(lambda self: self.info.id)
+    status = property(lambda self: str(self.info.status))
+    progress = property(lambda self: self.info.progress)
+    error = property(lambda self: self.info.error)
+    stats = property(lambda self: self.info.stats.model_dump(exclude_unset=True)
+                     if self.info.stats else {})  # fmt: skip
+
+    @property
+    def finished(self) -> bool:
+        return self.status in FINISHED
+
+    def __repr__(self) -> str:
+        return f"<brass.Job {self.id} {self.status} {self.progress:.0%}>"
+
+    def _update(self, response: httpx.Response) -> Job:
+        self.info = JobOut.model_validate(response.json())
+        return self
+
+    def refresh(self) -> Job:
+        return self._update(self.client._request("GET", self.info.links.self))
+
+    def wait(
+        self,
+        *,
+        timeout: float | None = None,
+        progress: Callable[[Job], None] | None = None,
+        interval: float = 0.2,
+        max_interval: float = 2.0,
+    ) -> Job:
+        """Poll until the job has finished (any of succeeded, failed, cancelled).
+
+        ``progress(job)`` is called with each state seen, the first and last included.
+        The pause grows from ``interval`` to ``max_interval``. Raises
+        :class:`WaitTimeout` after ``timeout`` seconds (None: no limit); the job goes
+        on on the server."""
+        t0 = time.monotonic()
+        while True:
+            if progress is not None:
+                progress(self)
+            if self.finished:
+                return self
+            waited = time.monotonic() - t0
+            if timeout is not None and waited >= timeout:
+                raise WaitTimeout(self, timeout)
+            pause = interval if timeout is None else min(interval, timeout - waited)
+            time.sleep(max(0.0, pause))
+            interval = min(interval * 1.25, max_interval)
+            self.refresh()
+
+    def image(self, format: str | None = None) -> bytes:
+        """The image's bytes in ``format`` (png, exr, tiff, jpg; None: the scene's
+        ``output.format``). :class:`~brass.Conflict` unless the job has succeeded."""
+        params = {"format": format} if format else None
+        return self.client._request("GET", self.info.links.image, params=params).content
+
+    def save(self, path: str | os.PathLike, format: str | None = None) -> Path:
+        """Download the image to ``path``, whole or not at all (format: from the
+        extension when None)."""
+        from kernels.files import atomic_write
+        from kernels.image import format_from_path
+
+        data = self.image(format or format_from_path(os.fspath(path)))
+        atomic_write(path, data, durable=False)
+        return Path(path)
+
+    def cancel(self) -> Job:
+        """Cancel: a queued job never starts, a running one stops within one tile.
+        :class:`~brass.Conflict` if it had already finished."""
+        return self._update(self.client._request("DELETE", self.info.links.self))
+
+    def retry(self) -> Job:
+        """Queue a failed or cancelled job again (``POST /v1/jobs/{id}/retry``, api.md
+        revision 2). :class:`~brass.Unsupported` where the server lacks the route,
+        :class:`~brass.Conflict` for a job in another state."""
+        return self._update(self.client._post_retry(self))
+
+
+@dataclass
+class JobPage:
+    """One page of ``GET /v1/jobs``; pass ``next`` as ``cursor=`` for the next one."""
+
+    jobs: list[Job]
+    next: str | None
+
+
+class Client:
+    """A Brass server's API.
+
+    ``url`` and ``token`` default to the ``BRASS_SERVER`` and ``BRASS_TOKEN`` /
+    ``BRASS_TOKEN_FILE`` settings. ``timeout`` bounds each request (seconds);
+    ``retry_budget`` bounds the total time spent waiting out 429/503 answers.
+    ``transport`` is httpx's (tests, proxies). Use it as a context manager, or call
+    :meth:`close`."""
+
+    def __init__(
+        self,
+        url: str | None = None,
+        token: str | None = None,
+        *,
+        timeout: float = 30.0,
+        retry_budget: float = 60.0,
+        transport: httpx.BaseTransport | None = None,
+    ):
+        if url is None or token is None:
+            from service.settings import Settings
+
+            settings = Settings()
+            url = url if url is not None else settings.server
+            token = token if token is not None else settings.token_value
+        self.url = url.rstrip("/")
+        self.retry_budget = retry_budget
+        headers = {"User-Agent": "brass-client/0.1.0"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self._http = httpx.Client(
+            base_url=self.url, headers=headers, timeout=timeout, transport=transport
+        )
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    # --- the calls
+
+    def submit(
+        self,
+        scene: Any,
+        *,
+        priority: int = 0,
+        idempotency_key: str | None = None,
+        overrides: Mapping[str, Any] | None = None,
+    ) -> Job:
+        """Submit a scene: a path, JSON bytes, a dict or a :class:`brass.Scene`.
+
+        ``overrides`` sets fields by path first (``{"camera.width": 320}``). The server
+        validates it: :class:`~brass.SceneRejected` lists each bad field."""
+        headers = {"Content-Type": "application/json"}
+        if idempotency_key:
+            headers["Idempotency-Key"] = idempotency_key
+        params = {"priority": priority} if priority else None
+        body = _scene_body(scene, overrides)
+        response = self._request("POST", "/v1/jobs", content=body, headers=headers, params=params)
+        return Job(self, JobOut.model_validate(response.json()))
+
+    def job(self, job_id: str) -> Job:
+        """The job with this id (:class:`~brass.NotFound` if there is none)."""
+        return Job(self, self._job_info(job_id))
+
+    def jobs(
+        self, *, status: str | None = None, limit: int = 50, cursor: str | None = None
+    ) -> JobPage:
+        """One page of jobs, newest first, optionally only those in ``status``."""
+        params: dict[str, Any] = {"limit": limit}
+        if status:
+            params["status"] = status
+        if cursor:
+            params["cursor"] = cursor
+        page = self._request("GET", "/v1/jobs", params=params).json()
+        jobs = [Job(self, JobOut.model_validate(j)) for j in page["jobs"]]
+        return JobPage(jobs, page.get("next"))
+
+    def iter_jobs(self, *, status: str | None = None, page_size: int = 100) -> Iterator[Job]:
+        """Every job, newest first, following the pages' cursors."""
+        cursor = None
+        while True:
+            page = self.jobs(status=status, limit=page_size, cursor=cursor)
+            yield from page.jobs
+            if not page.next:
+                return
+            cursor = page.next
+
+    def workers(self, *, state: str | None = None) -> list[WorkerOut]:
+        """The render workers on the server's job store (``active``, ``lost``, ``stopped``)."""
+        params = {"state": state} if state else None
+        body = self._request("GET", "/v1/workers", params=params).json()
+        return [WorkerOut.model_validate(w) for w in body["workers"]]
+
+    def health(self) -> dict:
+        """``GET /healthz`` (its body also when the server says 503)."""
+        response = self._send("GET", "/healthz")
+        return response.json()
+
+    # --- plumbing
+
+    def _job_info(self, job_id: str) -> JobOut:
+        if not job_id or "/" in job_id or len(job_id) > 200:
+            raise ValueError(f"{job_id!r} is not a job id")
+        return JobOut.model_validate(self._request("GET", f"/v1/jobs/{job_id}").json())
+
+    def _post_retry(self, job: Job) -> httpx.Response:
+        response = self._send("POST", f"{job.info.links.self}/retry")
+        if response.status_code == 405 or (
+            response.status_code == 404 and self._exists(job.id)
+        ):  # the job is there, so the 404 is the route's
+            raise Unsupported("retry (POST /v1/jobs/{id}/retry)", self.url)
+        return _checked(response)
+
+    def _exists(self, job_id: str) -> bool:
+        response = self._send("GET", f"/v1/jobs/{job_id}")
+        return response.status_code == 200
+
+    def _request(self, method: str, url: str, **kw) -> httpx.Response:
+        return _checked(self._send(method, url, **kw))
+
+    def _send(self, method: str, url: str, **kw) -> httpx.Response:
+        """One call, retried while the server answers 429/503 with time left in
+        ``retry_budget`` (each pause: its ``Retry-After``, else 0.5, 1, 2, … s)."""
+        deadline = time.monotonic() + self.retry_budget
+        backoff = 0.5
+        while True:
+            try:
+                response = self._http.request(method, url, **kw)
+            except httpx.HTTPError as exc:
+                raise Unreachable(f"cannot reach the server at {self.url}: {exc}") from None
+            if response.status_code not in RETRY_STATUSES:
+                return response
+            pause = retry_after(response.headers.get("retry-after"))
+            pause = backoff if pause is None else pause
+            if time.monotonic() + pause > deadline:
+                return response
+            time.sleep(pause)
+            backoff = min(backoff * 2, 10.0)
+
+
+def _checked(response: httpx.Response) -> httpx.Response:
+    if response.status_code < 400:
+        return response
+    try:
+        body = response.json()
+    except ValueError:
+        body = None
+    raise api_error(response.status_code, body, response.text)
+
+
+def retry_after(value: str | None) -> float | None:
+    """A ``Retry-After`` header in seconds (delay-seconds or an HTTP date), None if absent
+    or unreadable."""
+    if not value:
+        return None
+    value = value.strip()
+    if value.isdigit():
+        return float(value)
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    return max(0.0, when.timestamp() - time.time())
+
+
+def _scene_body(scene: Any, overrides: Mapping[str, Any] | None) -> bytes:
+    """The request body: the document as given (the server reports its errors), with
+    ``overrides`` set by path."""
+    from brass.scene import apply_overrides, read_document
+
+    if hasattr(scene, "model_dump"):  # a brass.Scene
+        scene = scene.model_dump(mode="json")
+    if not overrides and isinstance(scene, bytes | bytearray):
+        return bytes(scene)
+    doc = read_document(scene)
+    if overrides:
+        doc = apply_overrides(doc, overrides)
+    return json.dumps(doc).encode()
