@@ -18,6 +18,8 @@ __all__ = [
     "EXIT_OK",
     "EXIT_USAGE",
     "UsageError",
+    "add_override_options",
+    "scene_overrides",
     "fail",
     "load_settings",
     "output_format",
@@ -102,3 +104,50 @@ def positive_float(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be greater than 0, got {text}")
     return value
+
+
+# The flags that set one scene field each: (flag, field path, argparse type, help).
+FIELD_FLAGS = (
+    ("--width", "camera.width", positive_int, "camera.width (pixels)"),
+    ("--height", "camera.height", positive_int, "camera.height (pixels)"),
+    ("--spp", "render.samples_per_pixel", positive_int, "render.samples_per_pixel (1, 4, 9, …)"),
+    ("--depth", "render.max_depth", int, "render.max_depth (mirror bounces, 0 to 16)"),
+    ("--precision", "render.precision", str, "render.precision (fp32 or fp64)"),
+)
+
+
+def add_override_options(p: argparse.ArgumentParser) -> None:
+    """``--width/--height/--spp/--depth/--precision`` and ``-D PATH=VALUE``."""
+    g = p.add_argument_group("scene overrides (validated like the scene; errors name the field)")
+    for flag, _path, kind, text in FIELD_FLAGS:
+        g.add_argument(flag, type=kind, help=f"override {text}")
+    g.add_argument(
+        "-D",
+        dest="define",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="set any field: -D camera.fov_y=30 -D 'objects[0].center=[0,1,0]' "
+        "(VALUE is JSON, else a string; repeatable; the flags above win)",
+    )
+
+
+def scene_overrides(args: argparse.Namespace) -> dict:
+    """``{field path: value}`` from ``-D`` then the field flags (the flags win)."""
+    from brass.scene import parse_path, parse_value
+
+    overrides = {}
+    for item in args.define:
+        path, sep, text = item.partition("=")
+        if not sep or not path.strip():
+            raise UsageError(f"-D {item}: write it as PATH=VALUE (for example camera.fov_y=30)")
+        try:
+            parse_path(path.strip())
+        except ValueError as exc:
+            raise UsageError(f"-D {item}: {exc}") from None
+        overrides[path.strip()] = parse_value(text)
+    for flag, path, _kind, _text in FIELD_FLAGS:
+        value = getattr(args, flag[2:])
+        if value is not None:
+            overrides[path] = value
+    return overrides

@@ -13,6 +13,7 @@ import sys
 
 from service.cli import common
 from service.cli.common import EXIT_FAILED, EXIT_OK, EXIT_USAGE, fail
+from service.cli.progress import Progress
 
 __all__ = ["register"]
 
@@ -23,33 +24,47 @@ def _device(args: argparse.Namespace) -> str | None:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    """Render a scene file locally and write the image."""
-    from kernels.image import write_image
-    from kernels.render import Renderer, RenderError
-    from kernels.scene import SceneError, parse_scene
+    """Render a scene file locally and write the image (whole, or not at all)."""
+    from brass.scene import load_scene
+    from kernels.scene import SceneError
 
     fmt = common.output_format(args.output)
-    data = common.read_scene_file(args.scene)
+    overrides = common.scene_overrides(args)
     try:
-        scene = parse_scene(data)
+        scene = load_scene(args.scene, overrides)
+    except OSError as exc:
+        return fail(EXIT_USAGE, f"cannot read {args.scene}: {exc.strerror}")
     except SceneError as exc:
         lines = "\n".join(f"  {e}" for e in exc.errors)
         return fail(EXIT_USAGE, f"{args.scene} is not a valid scene:\n{lines}")
-    overrides = {}
-    if args.precision:
-        overrides["precision"] = args.precision
-    if args.spp is not None:
-        overrides["samples_per_pixel"] = args.spp
-    if overrides:
-        try:
-            doc = scene.model_dump(mode="json")
-            doc["render"].update(overrides)
-            scene = parse_scene(doc)
-        except SceneError as exc:
-            return fail(EXIT_USAGE, "; ".join(str(e) for e in exc.errors))
+    try:
+        stats = _render_and_write(args, scene, fmt)
+    except KeyboardInterrupt:
+        # write_image renames a finished temporary file into place and removes it
+        # on any exception, so an interrupt here leaves no file at args.output.
+        return fail(130, f"interrupted: {args.output} not written")
+    if isinstance(stats, int):
+        return stats
+    cam = scene.camera
+    print(
+        f"{args.output}: {cam.width}x{cam.height}, {stats['kernel']}\n"
+        f"  render {stats['render_seconds'] * 1e3:.1f} ms "
+        f"(build {stats['build_seconds'] * 1e3:.1f} ms{'' if stats['program_built'] else ', cached'}, "
+        f"kernel {stats['kernel_seconds'] * 1e3:.1f} ms), "
+        f"{stats['mrays_per_s']:.1f} Mrays/s on {stats['device']}"
+    )
+    return EXIT_OK
+
+
+def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
+    """Render with a progress bar, write the image: its stats, or an exit status."""
+    from kernels.image import write_image
+    from kernels.render import Renderer, RenderError
 
     try:
-        result = Renderer(_device(args)).render(scene, robust=not args.naive)
+        with Progress("render", enabled=not args.quiet) as bar:
+            renderer = Renderer(_device(args))
+            result = renderer.render(scene, robust=not args.naive, progress=bar.update)
     except RenderError as exc:
         return fail(EXIT_FAILED, f"render failed: {exc}")
     except RuntimeError as exc:  # DeviceNotFound
@@ -67,15 +82,7 @@ def cmd_render(args: argparse.Namespace) -> int:
                     quantization=args.quantization)  # fmt: skip
     except (OSError, ValueError) as exc:
         return fail(EXIT_FAILED, f"cannot write {args.output}: {exc}")
-    cam = scene.camera
-    print(
-        f"{args.output}: {cam.width}x{cam.height}, {stats['kernel']}\n"
-        f"  render {stats['render_seconds'] * 1e3:.1f} ms "
-        f"(build {stats['build_seconds'] * 1e3:.1f} ms{'' if stats['program_built'] else ', cached'}, "
-        f"kernel {stats['kernel_seconds'] * 1e3:.1f} ms), "
-        f"{stats['mrays_per_s']:.1f} Mrays/s on {stats['device']}"
-    )
-    return EXIT_OK
+    return stats
 
 
 def cmd_devices(args: argparse.Namespace) -> int:
@@ -119,10 +126,8 @@ def register(sub) -> None:
     p.add_argument("scene", help="scene document (JSON)")
     p.add_argument("-o", "--output", required=True, help="output image: .png .jpg .exr .tiff")
     p.add_argument("--device", default=None, help="OpenCL device name substring")
-    p.add_argument("--precision", choices=["fp32", "fp64"], help="override render.precision")
-    p.add_argument(
-        "--spp", type=common.positive_int, help="override render.samples_per_pixel (at least 1)"
-    )
+    common.add_override_options(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--quantization",
         choices=["round", "truncate"],
