@@ -61,10 +61,12 @@ def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     from kernels.image import write_image
     from kernels.render import Renderer, RenderError
 
+    settings = common.load_settings()  # BRASS_DEVICE and BRASS_TILE_ROWS, as a worker's
+    device = args.device if args.device is not None else settings.device
     try:
         with Progress("render", enabled=not args.quiet) as bar:
-            renderer = Renderer(_device(args))
-            result = renderer.render(scene, robust=not args.naive, progress=bar.update)
+            result = Renderer(device).render(scene, robust=not args.naive, progress=bar.update,
+                                             tile_rows=settings.tile_rows)  # fmt: skip
     except RenderError as exc:
         return fail(EXIT_FAILED, f"render failed: {exc}")
     except RuntimeError as exc:  # DeviceNotFound

@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.service.conftest import launch, wait_gone
@@ -123,3 +124,62 @@ def test_submit_wait_times_out_with_a_hint_when_no_worker_is_alive(tmp_path):
         assert_usage_error(res, "--timeout")
     finally:
         assert server.stop() == 0
+
+
+def test_get_cancel_retry_jobs_workers(server, heavy_doc, tmp_path):
+    """Every client command against a real server and worker."""
+    import httpx
+
+    scene = tmp_path / "heavy.json"
+    scene.write_text(json.dumps(heavy_doc))
+    url = ("--server", server.url)
+    res = brass("submit", str(scene), *url)
+    assert res.returncode == 0, res.stderr
+    job_id = res.stdout.strip()
+    deadline = time.monotonic() + 60
+    while httpx.get(f"{server.url}/v1/jobs/{job_id}").json()["status"] == "queued":
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+
+    res = brass("cancel", job_id, *url)
+    assert res.returncode == 0 and f"{job_id}  cancelled" in res.stdout, res.stderr
+    res = brass("workers", "--state", "active", *url)
+    assert res.returncode == 0 and "active" in res.stdout and "pthread" in res.stdout, res.stdout
+    res = brass("cancel", job_id, *url)
+    assert res.returncode == 1 and "409" in res.stderr
+    res = brass("get", job_id, "--json", *url)
+    assert res.returncode == 0 and json.loads(res.stdout)["status"] == "cancelled"
+    res = brass("get", job_id, *url, "-o", str(tmp_path / "x.png"))
+    assert res.returncode == 1 and f"job {job_id} cancelled" in res.stderr
+    assert not (tmp_path / "x.png").exists()
+
+    res = brass("retry", job_id, *url)  # the server has no POST /v1/jobs/{id}/retry yet
+    assert res.returncode == 1 and "does not support retry" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
+    res = brass("jobs", "--status", "cancelled", *url)
+    assert res.returncode == 0 and job_id in res.stdout
+    res = brass("get", "no-such-job", *url)
+    assert res.returncode == 1 and "404" in res.stderr
+
+
+def test_submit_with_overrides_then_get_the_image(server, tmp_path):
+    scene_path, _ = small_scene(tmp_path)
+    url = ("--server", server.url)
+    out = tmp_path / "o.exr"
+    res = brass("submit", str(scene_path), *url, "--width", "40", "--height", "30",
+                "-D", "camera.fov_y=30", "-o", str(out))  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "succeeded" in res.stderr and "\x1b" not in res.stderr  # plain lines in a pipe
+    from brass.scene import load_scene
+    from kernels.image import read_image
+    from kernels.render import Renderer
+
+    want = load_scene(scene_path, {"camera.width": 40, "camera.height": 30, "camera.fov_y": 30})
+    image, _ = read_image(out)
+    np.testing.assert_array_equal(image, Renderer().render(want).image)
+    job_id = res.stdout.split("job ")[1].split(",")[0]
+    again = tmp_path / "again.png"
+    res = brass("get", job_id, *url, "-o", str(again), "-q")
+    assert res.returncode == 0 and again.stat().st_size > 0, res.stderr
+    res = brass("submit", str(scene_path), *url, "-D", "camera.fov_y=200")
+    assert_usage_error(res, "camera.fov_y: must be < 180")

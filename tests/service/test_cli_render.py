@@ -126,3 +126,104 @@ def test_schema_is_json_schema():
     schema = json.loads(brass("schema").stdout)
     assert schema["$schema"].startswith("https://json-schema.org/")
     assert "Sphere" in schema["$defs"] and "camera" in schema["properties"]
+
+
+def test_overrides_set_the_scene_fields(tmp_path):
+    scene_path, _ = small_scene(tmp_path)
+    out = tmp_path / "o.exr"
+    res = brass("render", str(scene_path), "-o", str(out), "--width", "40", "--height", "30",
+                "--depth", "1", "-D", "camera.fov_y=30", "-D", "objects[0].radius=0.5")  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    from brass.scene import load_scene
+
+    want = load_scene(scene_path, {"camera.width": 40, "camera.height": 30, "render.max_depth": 1,
+                                   "camera.fov_y": 30, "objects[0].radius": 0.5})  # fmt: skip
+    image, _ = read_image(out)
+    np.testing.assert_array_equal(image, Renderer().render(want).image)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["-D", "camera.fov_y=200"], "camera.fov_y: must be < 180"),
+        (["-D", "objects[9].radius=1"], "objects[9]: there are only"),
+        (["-D", "camera.fov_y"], "write it as PATH=VALUE"),
+        (["-D", "camera..fov=1"], "not a field path"),
+        (["--precision", "fp16"], "render.precision"),
+        (["--width", "0"], "--width"),
+    ],
+)
+def test_bad_overrides_exit_2_naming_the_field(tmp_path, args, message):
+    scene_path, _ = small_scene(tmp_path)
+    res = brass("render", str(scene_path), "-o", str(tmp_path / "x.png"), *args)
+    assert res.returncode == 2 and message in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr and not (tmp_path / "x.png").exists()
+
+
+def test_progress_is_plain_lines_off_a_terminal(tmp_path):
+    scene_path, _ = small_scene(tmp_path)
+    res = brass(
+        "render", str(scene_path), "-o", str(tmp_path / "p.png"), env={"BRASS_TILE_ROWS": "9"}
+    )  # fmt: skip: six tiles of 9 rows
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("render:")]
+    # one line per tenth done, at most: the renderer may round the tile to its packet rows
+    done = [int(ln.split()[1].rstrip("%")) for ln in lines]
+    assert len(done) >= 3 and done == sorted(set(done)) and done[-1] == 100, res.stderr
+    assert "\x1b" not in res.stderr and "\r" not in res.stderr
+    quiet = brass("render", str(scene_path), "-o", str(tmp_path / "q.png"), "-q")
+    assert quiet.returncode == 0 and quiet.stderr == ""
+
+
+def test_progress_is_a_bar_on_a_terminal(tmp_path):
+    """stderr on a pseudo-terminal: rich draws (and redraws) a bar."""
+    import pty
+
+    scene_path, _ = small_scene(tmp_path)
+    leader, follower = pty.openpty()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "BRASS_TILE_ROWS": "9"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "render", str(scene_path), "-o",
+         str(tmp_path / "t.png")], stdout=subprocess.PIPE, stderr=follower, env=env,
+    )  # fmt: skip
+    os.close(follower)
+    drawn = b""
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        drawn += chunk
+    os.close(leader)
+    assert proc.wait(timeout=120) == 0
+    assert b"\x1b[" in drawn and b"100%" in drawn and b"render" in drawn, drawn[-500:]
+
+
+@pytest.mark.slow
+def test_ctrl_c_leaves_no_partial_file(tmp_path):
+    """SIGINT to a real ``brass render`` mid-render: exit 130, nothing at -o, no temporary."""
+    import signal
+    import time
+
+    from tests.service.conftest import heavy_scene
+
+    scene_path = tmp_path / "heavy.json"
+    scene_path.write_text(json.dumps(heavy_scene(320, 240, spp=64)))
+    out = tmp_path / "out" / "heavy.png"
+    out.parent.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "BRASS_TILE_ROWS": "8"}  # 30 tiles
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "render", str(scene_path), "-o", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    first = proc.stderr.readline()  # the first tile is done: the kernel is running
+    assert first.startswith("render:") and "100%" not in first, first
+    proc.send_signal(signal.SIGINT)
+    t0 = time.monotonic()
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130, rest
+    assert time.monotonic() - t0 < 30
+    assert "interrupted" in rest and "not written" in rest and "Traceback" not in rest
+    assert list(out.parent.iterdir()) == []
