@@ -18,6 +18,7 @@ from __future__ import annotations
 import email.utils
 import json
 import os
+import re
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ __all__ = ["Client", "Job", "JobPage"]
 
 FINISHED = ("succeeded", "failed", "cancelled")
 RETRY_STATUSES = (429, 503)
+_SAFE_ID = re.compile(r"[A-Za-z0-9_-]{1,128}")
 
 
 class Job:
@@ -97,18 +99,31 @@ class Job:
     def image(self, format: str | None = None) -> bytes:
         """The image's bytes in ``format`` (png, exr, tiff, jpg; None: the scene's
         ``output.format``). :class:`~brass.Conflict` unless the job has succeeded."""
-        params = {"format": format} if format else None
-        return self.client._request("GET", self.info.links.image, params=params).content
+        return self._image_response(format).content
 
-    def save(self, path: str | os.PathLike, format: str | None = None) -> Path:
-        """Download the image to ``path``, whole or not at all (format: from the
-        extension when None)."""
+    def save(self, path: str | os.PathLike | None = None, format: str | None = None) -> Path:
+        """Download the image to ``path``, whole or not at all; the path written.
+
+        The format is ``format``, else ``path``'s extension's; with no ``path``, the
+        scene's ``output.format`` into ``<job id>.<ext>`` in the current directory."""
         from kernels.files import atomic_write
-        from kernels.image import format_from_path
+        from kernels.image import FORMATS, format_from_path
 
-        data = self.image(format or format_from_path(os.fspath(path)))
-        atomic_write(path, data, durable=False)
+        if path is not None and format is None:
+            format = format_from_path(os.fspath(path))
+        response = self._image_response(format)
+        if path is None:
+            if not _SAFE_ID.fullmatch(self.id):
+                raise ValueError(f"job id {self.id!r} is not usable as a file name; give a path")
+            media = response.headers.get("content-type", "").split(";")[0].strip()
+            ext = next((f.extension for f in FORMATS.values() if f.content_type == media), "")
+            path = f"{self.id}{ext or '.img'}"
+        atomic_write(path, response.content, durable=False)
         return Path(path)
+
+    def _image_response(self, format: str | None) -> httpx.Response:
+        params = {"format": format} if format else None
+        return self.client._request("GET", self.info.links.image, params=params)
 
     def cancel(self) -> Job:
         """Cancel: a queued job never starts, a running one stops within one tile.
