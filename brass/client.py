@@ -81,10 +81,13 @@ class Job:
         ``progress(job)`` is called with each state seen, the first and last included.
         The pause grows from ``interval`` to ``max_interval``. Raises
         :class:`WaitTimeout` after ``timeout`` seconds (None: no limit); the job goes
-        on on the server."""
+        on on the server. A server that stops answering (a restart) is polled on for
+        up to the client's ``retry_budget`` before :class:`~brass.Unreachable` is raised:
+        its jobs are durable."""
         t0 = time.monotonic()
+        lost_since = None
         while True:
-            if progress is not None:
+            if progress is not None and lost_since is None:
                 progress(self)
             if self.finished:
                 return self
@@ -94,7 +97,13 @@ class Job:
             pause = interval if timeout is None else min(interval, timeout - waited)
             time.sleep(max(0.0, pause))
             interval = min(interval * 1.25, max_interval)
-            self.refresh()
+            try:
+                self.refresh()
+                lost_since = None
+            except Unreachable:
+                lost_since = lost_since or time.monotonic()
+                if time.monotonic() - lost_since > self.client.retry_budget:
+                    raise
 
     def image(self, format: str | None = None) -> bytes:
         """The image's bytes in ``format`` (png, exr, tiff, jpg; None: the scene's

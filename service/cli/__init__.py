@@ -2,7 +2,9 @@
 
 - :mod:`service.cli.local`: ``render``, ``devices``, ``schema`` (this machine's renderer)
 - :mod:`service.cli.server`: ``serve``, ``worker`` (the service's processes)
-- :mod:`service.cli.client`: ``submit``, ``jobs`` (over the HTTP API)
+- :mod:`service.cli.client`: ``submit``, ``get``, ``cancel``, ``retry``, ``jobs``, ``workers``
+  (over the HTTP API, on :class:`brass.Client`)
+- :mod:`service.cli.progress`: the progress bar (rich) or plain lines
 - :mod:`service.cli.common`: exit codes, error output and settings they share
 
 Exit codes: 0 success, 1 a failed render or job or an unreachable device or

@@ -127,3 +127,52 @@ def test_retry_after_is_honoured_and_bounded(start_server):
             second.wait(timeout=1)  # no worker: it stays queued
         assert timeout.value.job.status == "queued"
         assert client.job(second.id).status == "queued"  # giving up waiting lost nothing
+
+
+def test_retry_after_reads_seconds_and_http_dates():
+    from email.utils import formatdate
+
+    from brass.client import retry_after
+
+    assert retry_after("3") == 3.0
+    assert retry_after(None) is None and retry_after("soon") is None
+    assert 5 < retry_after(formatdate(time.time() + 10, usegmt=True)) <= 10
+    assert retry_after(formatdate(time.time() - 10, usegmt=True)) == 0.0
+
+
+def test_url_and_token_default_to_the_settings(server, monkeypatch, tmp_path):
+    token_file = tmp_path / "token"
+    token_file.write_text("from-a-file\n")
+    monkeypatch.setenv("BRASS_SERVER", server.url)
+    monkeypatch.setenv("BRASS_TOKEN_FILE", str(token_file))
+    with brass.Client() as client:
+        assert client.url == server.url
+        assert client._http.headers["Authorization"] == "Bearer from-a-file"
+        assert client.health()["status"] == "ok"
+
+
+@pytest.mark.slow
+def test_wait_rides_out_a_server_restart(start_server, tmp_path):
+    """The job is durable, so a wait goes on through a restart of the server."""
+    from tests.service.conftest import launch
+
+    data = tmp_path / "data"
+    first = start_server(data, workers=0)
+    restarted = []
+
+    def restart():
+        first.stop()
+        restarted.append(launch(data, workers=1, port=first.port))
+
+    with brass.Client(first.url, "", retry_budget=60) as client:
+        job = client.submit(FLOOR)
+        threading.Timer(0.5, restart).start()
+        try:
+            assert job.wait(timeout=120).status == "succeeded"
+        finally:
+            deadline = time.monotonic() + 60
+            while not restarted and time.monotonic() < deadline:
+                time.sleep(0.1)
+            for s in restarted:
+                s.stop()
+    assert restarted and job.stats["rays"] > 0
