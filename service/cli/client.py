@@ -92,7 +92,11 @@ def _wait_and_save(client, job, args: argparse.Namespace) -> int:
         with Progress(job.id, enabled=not args.quiet) as bar:
             job.wait(timeout=args.timeout, progress=_Watcher(client, bar))
     except WaitTimeout as exc:
-        return fail(EXIT_FAILED, f"{exc} (--timeout; brass jobs shows it)")
+        return fail(
+            EXIT_FAILED,
+            f"job {job.id} is still {exc.job.status} after {args.timeout:g} s (--timeout); "
+            f"it goes on on the server (brass get {job.id})",
+        )
     except KeyboardInterrupt:
         return fail(130, f"stopped waiting; job {job.id} goes on (brass get {job.id})")
     if job.status != "succeeded":
