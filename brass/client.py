@@ -252,9 +252,9 @@ class Client:
         return [WorkerOut.model_validate(w) for w in body["workers"]]
 
     def health(self) -> dict:
-        """``GET /healthz`` (its body also when the server says 503)."""
-        response = self._send("GET", "/healthz")
-        return response.json()
+        """``GET /healthz``: its body, also when the server says 503 (not retried: the
+        503 is the answer)."""
+        return self._send("GET", "/healthz", retry=False).json()
 
     # --- plumbing
 
@@ -278,7 +278,7 @@ class Client:
     def _request(self, method: str, url: str, **kw) -> httpx.Response:
         return _checked(self._send(method, url, **kw))
 
-    def _send(self, method: str, url: str, **kw) -> httpx.Response:
+    def _send(self, method: str, url: str, *, retry: bool = True, **kw) -> httpx.Response:
         """One call, retried while the server answers 429/503 with time left in
         ``retry_budget`` (each pause: its ``Retry-After``, else 0.5, 1, 2, … s)."""
         deadline = time.monotonic() + self.retry_budget
@@ -288,7 +288,7 @@ class Client:
                 response = self._http.request(method, url, **kw)
             except httpx.HTTPError as exc:
                 raise Unreachable(f"cannot reach the server at {self.url}: {exc}") from None
-            if response.status_code not in RETRY_STATUSES:
+            if not retry or response.status_code not in RETRY_STATUSES:
                 return response
             pause = retry_after(response.headers.get("retry-after"))
             pause = backoff if pause is None else pause
