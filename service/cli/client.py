@@ -116,7 +116,8 @@ def _save(job, output: str | None) -> None:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    """Submit a scene to a Brass server; with --wait or -o, wait and save the image."""
+    """Submit a scene to a Brass server; with --wait or -o, wait and save the image
+    (to -o, else to <job id>.<ext> in the scene's output format)."""
     if args.output:
         output_format(args.output)  # a bad extension is refused before anything is sent
     overrides = scene_overrides(args)
@@ -150,7 +151,8 @@ def _read_scene(path: str) -> bytes:
 
 
 def cmd_get(args: argparse.Namespace) -> int:
-    """Show a job; with -o, save its image (with --wait, once it has finished)."""
+    """Show a job; with --wait or -o, wait for it to finish and save its image
+    (to -o, else to <job id>.<ext> in the scene's output format)."""
     if args.output:
         output_format(args.output)
 
