@@ -132,23 +132,36 @@ def load_scene(
     overrides: Mapping[str, Any] | None = None,
     *,
     limits: SceneLimits | None = None,
+    base_dir: str | os.PathLike | None = None,
 ) -> Scene:
     """A validated scene from a file path, JSON bytes, a dict or a :class:`Scene`.
 
     ``overrides`` maps field paths to values (``{"camera.fov_y": 30}``), set before
-    validation. Raises :class:`SceneError` naming each bad field by its path, or
-    ValueError for a path that does not fit the document."""
+    validation. The ``file`` of each mesh is read from ``base_dir``: by default the scene
+    file's folder, else the current directory (``kernels.meshresolve``: a file must
+    stay inside it). Raises :class:`SceneError` naming each bad field by its path."""
     if isinstance(source, Scene):
         if not overrides and limits is None:
             return source
         source = source.model_dump(mode="json")
+    if base_dir is None and isinstance(source, str | os.PathLike):
+        base_dir = Path(source).resolve().parent
     doc = read_document(source)
     if overrides:
         try:
             doc = apply_overrides(doc, overrides)
         except ValueError as exc:
             raise SceneError([FieldError("", str(exc))]) from None
-    return parse_scene(doc, limits)
+    return _resolved(parse_scene(doc, limits), base_dir or Path.cwd(), limits)
+
+
+def _resolved(scene: Scene, base_dir, limits: SceneLimits | None) -> Scene:
+    from kernels.meshresolve import resolve_meshes
+    from kernels.scene import Mesh
+
+    if not any(isinstance(o, Mesh) and not o.resolved for o in scene.objects):
+        return scene  # nothing to read: skip the mesh readers' imports
+    return resolve_meshes(scene, base_dir=base_dir, limits=limits)
 
 
 class Rendered(NamedTuple):

@@ -11,6 +11,7 @@ object); it raises :class:`SceneError` with the list of field errors.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 from dataclasses import dataclass
@@ -19,9 +20,7 @@ from importlib import resources
 from typing import Annotated, Any, Literal
 
 from pydantic import (
-    BaseModel,
     BeforeValidator,
-    ConfigDict,
     Field,
     Strict,
     TypeAdapter,
@@ -30,6 +29,10 @@ from pydantic import (
     model_validator,
 )
 from pydantic_core import PydanticCustomError
+
+from kernels.scene_errors import FieldError, PathError, SceneError, errors_of, shown
+from kernels.scene_objects import Mesh, Plane, SceneObject, Sphere, Transform, Triangle
+from kernels.scene_types import PARALLEL_EPS, RGB, Int, Model, Name, Real, Vec3, cross, norm, sub
 
 __all__ = [
     "Camera",
@@ -45,82 +48,19 @@ __all__ = [
     "SceneError",
     "SceneLimits",
     "Sphere",
+    "Transform",
     "Triangle",
+    "check_limits",
     "parse_scene",
     "presets",
     "scene_json_schema",
 ]
 
 # ---------------------------------------------------------------------------
-# Scalar and vector types
-
-Real = Annotated[float, Strict(), Field(allow_inf_nan=False)]
-"""A finite JSON number (ints accepted, strings and booleans refused)."""
-
-Int = Annotated[int, Strict()]
-"""A JSON integer: ``1.0``, ``1.5``, ``"2"`` and ``true`` are all refused."""
-
-
-def _triple(what: str):
-    """Refuse anything but a list of exactly 3 items with one error at the list itself."""
-
-    def check(v: Any) -> Any:
-        # Any sized sequence (a list from JSON; a tuple or numpy array from Python code).
-        sized = hasattr(v, "__len__") and not isinstance(v, (str, bytes, dict))
-        if not sized or len(v) != 3:
-            got = f"{len(v)} items" if sized else _json_type(v)
-            raise PydanticCustomError("triple", f"must be a list of 3 {what}, got {got}")
-        return v
-
-    return BeforeValidator(check)
-
-
-def _json_type(v: Any) -> str:
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return "a boolean"
-    if isinstance(v, (int, float)):
-        return "a number"
-    if isinstance(v, str):
-        return "a string"
-    if isinstance(v, dict):
-        return "an object"
-    return type(v).__name__
-
-
-Vec3 = Annotated[tuple[Real, Real, Real], _triple("numbers")]
-_Channel = Annotated[Real, Field(ge=0)]
-RGB = Annotated[tuple[_Channel, _Channel, _Channel], _triple("numbers (r, g, b)")]
-Name = Annotated[str, Strict(), Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
-
-
-def _norm(v: tuple[float, float, float]) -> float:
-    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-
-
-def _sub(a, b) -> tuple[float, float, float]:
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
-
-
-def _cross(a, b) -> tuple[float, float, float]:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-# Relative tolerance below which two directions count as parallel and a
-# triangle as degenerate (|a x b| <= _PARALLEL_EPS * |a| |b|).
-_PARALLEL_EPS = 1e-12
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-
-# ---------------------------------------------------------------------------
 # Camera, lights, materials
 
 
-class Camera(_Model):
+class Camera(Model):
     position: Vec3
     look_at: Vec3
     up: Vec3 = (0.0, 1.0, 0.0)
@@ -130,24 +70,24 @@ class Camera(_Model):
 
     @model_validator(mode="after")
     def _check_frame(self) -> Camera:
-        forward = _sub(self.look_at, self.position)
-        if _norm(forward) == 0.0:
-            raise _PathError("look_at", "must differ from camera.position")
-        if _norm(self.up) == 0.0:
-            raise _PathError("up", "must be non-zero")
-        if _norm(_cross(forward, self.up)) <= _PARALLEL_EPS * _norm(forward) * _norm(self.up):
-            raise _PathError("up", "must not be parallel to look_at - position")
+        forward = sub(self.look_at, self.position)
+        if norm(forward) == 0.0:
+            raise PathError("look_at", "must differ from camera.position")
+        if norm(self.up) == 0.0:
+            raise PathError("up", "must be non-zero")
+        if norm(cross(forward, self.up)) <= PARALLEL_EPS * norm(forward) * norm(self.up):
+            raise PathError("up", "must not be parallel to look_at - position")
         return self
 
 
-class PointLight(_Model):
+class PointLight(Model):
     type: Literal["point"]
     position: Vec3
     color: RGB = (1.0, 1.0, 1.0)
     intensity: Annotated[Real, Field(ge=0)] = 1.0
 
 
-class DirectionalLight(_Model):
+class DirectionalLight(Model):
     type: Literal["directional"]
     direction: Vec3
     """The way the light travels (from the light into the scene)."""
@@ -157,7 +97,7 @@ class DirectionalLight(_Model):
     @field_validator("direction")
     @classmethod
     def _nonzero(cls, v):
-        if _norm(v) == 0.0:
+        if norm(v) == 0.0:
             raise ValueError("must be non-zero")
         return v
 
@@ -165,7 +105,7 @@ class DirectionalLight(_Model):
 Light = Annotated[PointLight | DirectionalLight, Field(discriminator="type")]
 
 
-class Material(_Model):
+class Material(Model):
     ambient: RGB
     diffuse: RGB
     specular: RGB
@@ -174,84 +114,10 @@ class Material(_Model):
 
 
 # ---------------------------------------------------------------------------
-# Objects
-
-
-class Sphere(_Model):
-    type: Literal["sphere"]
-    center: Vec3
-    radius: Annotated[Real, Field(gt=0)]
-    material: Name
-
-
-class Plane(_Model):
-    type: Literal["plane"]
-    point: Vec3
-    normal: Vec3
-    material: Name
-
-    @field_validator("normal")
-    @classmethod
-    def _nonzero(cls, v):
-        if _norm(v) == 0.0:
-            raise ValueError("must be non-zero")
-        return v
-
-
-def _degenerate(v0, v1, v2) -> bool:
-    e1, e2 = _sub(v1, v0), _sub(v2, v0)
-    return _norm(_cross(e1, e2)) <= _PARALLEL_EPS * _norm(e1) * _norm(e2) or _norm(e1) == 0.0
-
-
-class Triangle(_Model):
-    type: Literal["triangle"]
-    vertices: Annotated[tuple[Vec3, Vec3, Vec3], _triple("vertices")]
-    material: Name
-
-    @field_validator("vertices")
-    @classmethod
-    def _non_degenerate(cls, v):
-        if _degenerate(*v):
-            raise ValueError("triangle is degenerate (its vertices are collinear or repeated)")
-        return v
-
-
-class Mesh(_Model):
-    """An indexed triangle mesh.  Zero-area faces are dropped (they are invisible)."""
-
-    type: Literal["mesh"]
-    vertices: Annotated[list[Vec3], Field(min_length=3)]
-    faces: Annotated[
-        list[Annotated[tuple[Int, Int, Int], _triple("vertex indices")]], Field(min_length=1)
-    ]
-    material: Name
-
-    @model_validator(mode="after")
-    def _check_faces(self) -> Mesh:
-        n = len(self.vertices)
-        for i, face in enumerate(self.faces):
-            for j, index in enumerate(face):
-                if not 0 <= index < n:
-                    raise _PathError(
-                        f"faces[{i}][{j}]", f"index {index} is out of range (0 ≤ index < {n})"
-                    )
-        return self
-
-    def triangles(self) -> list[tuple[Vec3, Vec3, Vec3]]:
-        """The mesh's non-degenerate faces as vertex triples."""
-        vs = self.vertices
-        tris = [(vs[a], vs[b], vs[c]) for a, b, c in self.faces]
-        return [t for t in tris if not _degenerate(*t)]
-
-
-SceneObject = Annotated[Sphere | Plane | Triangle | Mesh, Field(discriminator="type")]
-
-
-# ---------------------------------------------------------------------------
 # Render settings and the document
 
 
-class RenderSettings(_Model):
+class RenderSettings(Model):
     samples_per_pixel: Annotated[Int, Field(ge=1, le=256)] = 1
     max_depth: Annotated[Int, Field(ge=0, le=16)] = 0
     shadows: Annotated[bool, Strict()] = False
@@ -271,17 +137,17 @@ class RenderSettings(_Model):
         return math.isqrt(self.samples_per_pixel)
 
 
-class Output(_Model):
+class Output(Model):
     format: Literal["png", "exr", "tiff", "jpg"] = "png"
 
 
 def _version_int(v: Any) -> Any:
     if isinstance(v, bool) or not isinstance(v, int):
-        raise PydanticCustomError("version", f"must be the integer 1, got {_shown(v)}")
+        raise PydanticCustomError("version", f"must be the integer 1, got {shown(v)}")
     return v
 
 
-class Scene(_Model):
+class Scene(Model):
     version: Annotated[Literal[1], BeforeValidator(_version_int)]
     camera: Camera
     background: RGB = (0.0, 0.0, 0.0)
@@ -302,7 +168,7 @@ class Scene(_Model):
         ]
         if unknown:
             own = ", ".join(sorted(self.materials)) or "none"
-            raise _PathError(
+            raise PathError(
                 [
                     (
                         path,
@@ -324,10 +190,27 @@ class Scene(_Model):
     def pixel_samples(self) -> int:
         return self.camera.width * self.camera.height * self.render.samples_per_pixel
 
+    def shapes(self) -> dict[str, Mesh]:
+        """One mesh per shape key (instances of a shape share one entry), in document order."""
+        out: dict[str, Mesh] = {}
+        for obj in self.objects:
+            if isinstance(obj, Mesh):
+                out.setdefault(obj.shape_key, obj)
+        return out
+
     @property
     def primitive_count(self) -> int:
-        """Spheres, planes and triangles, each mesh face counted."""
-        return sum(len(o.faces) if isinstance(o, Mesh) else 1 for o in self.objects)
+        """Spheres, planes and triangles, plus each shape's faces as written, counted once.
+
+        A file or asset mesh not yet read counts 0 faces; the resolver checks again.
+        """
+        simple = sum(1 for o in self.objects if not isinstance(o, Mesh))
+        return simple + sum(len(m.arrays.faces) for m in self.shapes().values() if m.resolved)
+
+    @property
+    def vertex_count(self) -> int:
+        """Each shape's vertices counted once (file or asset meshes once read)."""
+        return sum(len(m.arrays.vertices) for m in self.shapes().values() if m.resolved)
 
 
 # ---------------------------------------------------------------------------
@@ -346,141 +229,19 @@ def presets() -> dict[str, Material]:
 
 
 @dataclass(frozen=True)
-class FieldError:
-    path: str
-    message: str
+class SceneLimits:
+    """Sizes a scene may reach; the service passes its own settings.
 
-    def __str__(self) -> str:
-        return f"{self.path}: {self.message}" if self.path else self.message
-
-
-class SceneError(ValueError):
-    """A scene document that breaks the contract; ``errors`` names each field."""
-
-    def __init__(self, errors: list[FieldError]):
-        self.errors = errors
-        super().__init__("; ".join(str(e) for e in errors))
-
-
-class _PathError(ValueError):
-    """Raised inside a model validator to name sub-fields relative to the model.
-
-    ``_PathError(path, message)`` names one field; ``_PathError([(path, message), ...])``
-    several, so that every bad field is reported at once.
+    Meshes that share a shape key (instances) count their faces and vertices
+    once: they share one copy of the shape.
     """
 
-    def __init__(self, path: str | list[tuple[str, str]], message: str = ""):
-        self.items = [(path, message)] if isinstance(path, str) else list(path)
-        super().__init__("; ".join(f"{p}: {m}" for p, m in self.items))
-
-
-@dataclass(frozen=True)
-class SceneLimits:
-    """Sizes a scene may reach; the service passes its own settings."""
-
     max_pixel_samples: int = 1 << 27  # width × height × samples_per_pixel (4K at 16 spp)
-    max_primitives: int = 100_000  # spheres + planes + triangles + mesh faces
+    max_primitives: int = 20_000_000  # spheres + planes + triangles + each shape's faces
+    max_vertices: int = 20_000_000  # each shape's vertices
+    max_image_side: int = 16384  # camera.width and camera.height each
     max_lights: int = 64
     max_materials: int = 1024
-
-
-_TAGS = {"sphere", "plane", "triangle", "mesh", "point", "directional"}
-
-
-def _format_loc(loc: tuple) -> str:
-    out = ""
-    prev_int = False
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-            prev_int = True
-            continue
-        # Drop the discriminator segment pydantic inserts after a list index.
-        if prev_int and part in _TAGS:
-            prev_int = False
-            continue
-        prev_int = False
-        if part.startswith("function-") or part.endswith("]"):
-            continue
-        out += f".{part}" if out else part
-    return out
-
-
-_TYPE_MESSAGES = {
-    "int_type": "must be an integer, written without a decimal point or exponent",
-    "float_type": "must be a number",
-    "bool_type": "must be true or false",
-    "string_type": "must be a string",
-    "list_type": "must be a list",
-    "tuple_type": "must be a list",
-    "dict_type": "must be an object",
-    "model_type": "must be an object",
-    "model_attributes_type": "must be an object",
-    "finite_number": "must be a finite number (NaN, Infinity and overflows such as 1e999 are refused)",
-}
-
-
-def _shown(v: Any) -> str:
-    """A short JSON rendering of a bad input for an error message."""
-    try:
-        text = json.dumps(v, allow_nan=True, default=str)
-    except (TypeError, ValueError):
-        text = repr(v)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
-_UNION_TAGS = {
-    "objects": "'sphere', 'plane', 'triangle' or 'mesh'",
-    "lights": "'point' or 'directional'",
-}
-
-
-def _message(err: dict) -> str:
-    kind, ctx = err["type"], err.get("ctx") or {}
-    if kind in _TYPE_MESSAGES:
-        return f"{_TYPE_MESSAGES[kind]}, got {_shown(err.get('input'))}"
-    if kind == "missing":
-        return "is required"
-    if kind == "extra_forbidden":
-        return "is not a field of the scene document (unknown fields are refused)"
-    if kind == "greater_than":
-        return f"must be > {ctx['gt']:g}"
-    if kind == "greater_than_equal":
-        return f"must be ≥ {ctx['ge']:g}"
-    if kind == "less_than":
-        return f"must be < {ctx['lt']:g}"
-    if kind == "less_than_equal":
-        return f"must be ≤ {ctx['le']:g}"
-    if kind == "literal_error":
-        return f"must be {ctx.get('expected')}"
-    if kind in ("union_tag_invalid", "union_tag_not_found"):
-        tags = _UNION_TAGS.get(err["loc"][0] if err["loc"] else "", "")
-        got = f", got {ctx['tag']!r}" if kind == "union_tag_invalid" and "tag" in ctx else ""
-        return f"needs a 'type' field: one of {tags}{got}"
-    if kind == "string_pattern_mismatch":
-        return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
-    if kind in ("string_too_short", "string_too_long"):
-        return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
-    if kind == "too_short":
-        return f"must have at least {ctx.get('min_length')} items"
-    if kind == "too_long":
-        return f"must have at most {ctx.get('max_length')} items"
-    if kind == "value_error":
-        return str(ctx.get("error", err["msg"]))
-    return err["msg"]
-
-
-def _errors_of(exc: ValidationError) -> list[FieldError]:
-    errors = []
-    for err in exc.errors():
-        path = _format_loc(err["loc"])
-        error = (err.get("ctx") or {}).get("error")
-        if isinstance(error, _PathError):
-            for rel, message in error.items:
-                errors.append(FieldError(f"{path}.{rel}" if path else rel, message))
-        else:
-            errors.append(FieldError(path, _message(err)))
-    return errors
 
 
 def _refuse_constant(name: str):
@@ -488,10 +249,18 @@ def _refuse_constant(name: str):
 
 
 def _decode(data: bytes | str) -> Any:
+    # Decoding a big mesh creates millions of lists, each of which triggers the
+    # cyclic garbage collector's passes over everything alive; JSON makes no
+    # cycles, so pausing it is safe and halves the decode of a 72 MiB mesh.
+    paused = gc.isenabled()
+    gc.disable()
     try:
         return json.loads(data, parse_constant=_refuse_constant)
     except ValueError as exc:  # json.JSONDecodeError is a ValueError
         raise SceneError([FieldError("", f"the body is not valid JSON: {exc}")]) from None
+    finally:
+        if paused:
+            gc.enable()
 
 
 _SCENE = TypeAdapter(Scene)
@@ -509,13 +278,44 @@ def parse_scene(data: bytes | str | dict | Any, limits: SceneLimits | None = Non
     try:
         scene = _SCENE.validate_python(data)
     except ValidationError as exc:
-        raise SceneError(_errors_of(exc)) from None
+        raise SceneError(errors_of(exc)) from None
     check_limits(scene, limits or SceneLimits())
     return scene
 
 
 def check_limits(scene: Scene, limits: SceneLimits) -> None:
     """Refuse a valid scene that exceeds ``limits``, naming the field and the limit."""
+    errors = [*_image_errors(scene, limits)]
+    if scene.primitive_count > limits.max_primitives:
+        errors.append(
+            FieldError(
+                "objects",
+                f"{scene.primitive_count} primitives (mesh faces counted, each shape once) exceed "
+                f"the limit of {limits.max_primitives} (max_primitives)",
+            )
+        )
+    if scene.vertex_count > limits.max_vertices:
+        errors.append(
+            FieldError(
+                "objects",
+                f"{scene.vertex_count} mesh vertices (each shape once) exceed the limit of "
+                f"{limits.max_vertices} (max_vertices)",
+            )
+        )
+    counted = (
+        ("lights", scene.lights, limits.max_lights),
+        ("materials", scene.materials, limits.max_materials),
+    )
+    for name, items, limit in counted:
+        if len(items) > limit:
+            errors.append(
+                FieldError(name, f"{len(items)} {name} exceed the limit of {limit} (max_{name})")
+            )
+    if errors:
+        raise SceneError(errors)
+
+
+def _image_errors(scene: Scene, limits: SceneLimits) -> list[FieldError]:
     errors = []
     if scene.pixel_samples > limits.max_pixel_samples:
         errors.append(
@@ -526,31 +326,17 @@ def check_limits(scene: Scene, limits: SceneLimits) -> None:
                 "resolution or the samples",
             )
         )
-    if scene.primitive_count > limits.max_primitives:
-        errors.append(
-            FieldError(
-                "objects",
-                f"{scene.primitive_count} primitives (mesh faces counted) exceed the limit "
-                f"of {limits.max_primitives} (max_primitives)",
+    for side in ("width", "height"):
+        value = getattr(scene.camera, side)
+        if value > limits.max_image_side:
+            errors.append(
+                FieldError(
+                    f"camera.{side}",
+                    f"{value} exceeds the limit of {limits.max_image_side} pixels a side "
+                    "(max_image_side): render at most that, or in parts",
+                )
             )
-        )
-    if len(scene.lights) > limits.max_lights:
-        errors.append(
-            FieldError(
-                "lights",
-                f"{len(scene.lights)} lights exceed the limit of {limits.max_lights} (max_lights)",
-            )
-        )
-    if len(scene.materials) > limits.max_materials:
-        errors.append(
-            FieldError(
-                "materials",
-                f"{len(scene.materials)} materials exceed the limit of {limits.max_materials} "
-                "(max_materials)",
-            )
-        )
-    if errors:
-        raise SceneError(errors)
+    return errors
 
 
 def scene_json_schema() -> dict:

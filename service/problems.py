@@ -20,7 +20,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from kernels.scene import FieldError, SceneError
-from kernels.scene import _format_loc as format_loc  # the one JSON-path formatter
+from kernels.scene_errors import format_loc  # the one JSON-path formatter
 
 __all__ = ["PROBLEM_JSON", "Problem", "install_handlers", "problem_response", "problem_type"]
 

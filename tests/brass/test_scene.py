@@ -92,3 +92,14 @@ def test_import_brass_is_light():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[] ['httpx']", out.stdout
+
+
+def test_mesh_files_resolve_against_the_scene_files_folder():
+    path = EXAMPLES / "meshes.json"
+    scene = brass.load_scene(path, {"camera.width": 32, "camera.height": 18})
+    assert all(getattr(o, "resolved", True) for o in scene.objects)
+    doc = json.loads(path.read_text())
+    with pytest.raises(brass.SceneError) as info:
+        brass.load_scene(doc, base_dir=ROOT)  # the files are not in the repository's root
+    assert "objects[1].file" in {e.path for e in info.value.errors}
+    assert brass.load_scene(doc, base_dir=EXAMPLES).objects == brass.load_scene(path).objects
