@@ -135,12 +135,11 @@ def test_get_cancel_retry_jobs_workers(server, heavy_doc, tmp_path):
     url = ("--server", server.url)
     res = brass("submit", str(scene), *url)
     assert res.returncode == 0, res.stderr
-    job_id = res.stdout.strip()
-    deadline = time.monotonic() + 60
-    while httpx.get(f"{server.url}/v1/jobs/{job_id}").json()["status"] == "queued":
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-
+    # a second heavy job waits behind the first (one worker), so it is still queued
+    # or running (never finished) when the cancel lands, however slow the machine
+    first = res.stdout.strip()
+    job_id = httpx.post(f"{server.url}/v1/jobs", json=heavy_doc).json()["id"]
+    assert httpx.get(f"{server.url}/v1/jobs/{job_id}").json()["status"] in ("queued", "running")
     res = brass("cancel", job_id, *url)
     assert res.returncode == 0 and f"{job_id}  cancelled" in res.stdout, res.stderr
     res = brass("workers", "--state", "active", *url)
@@ -160,6 +159,7 @@ def test_get_cancel_retry_jobs_workers(server, heavy_doc, tmp_path):
     assert res.returncode == 0 and job_id in res.stdout
     res = brass("get", "no-such-job", *url)
     assert res.returncode == 1 and "404" in res.stderr
+    brass("cancel", first, *url)  # frees the worker for the next test (or it had finished)
 
 
 def test_submit_with_overrides_then_get_the_image(server, tmp_path):
