@@ -81,6 +81,7 @@ def test_sigkill_everything_loses_no_job(start_server, tmp_path, heavy_doc):
     assert again.stop() == 0
 
 
+@pytest.mark.slow
 def test_sigkill_server_only_workers_hand_back(start_server, tmp_path, heavy_doc):
     """SIGKILL of ``brass serve`` alone: its workers see it gone, hand back and exit."""
     data = tmp_path / "data"
@@ -100,6 +101,7 @@ def test_sigkill_server_only_workers_hand_back(start_server, tmp_path, heavy_doc
     assert again.stop() == 0
 
 
+@pytest.mark.slow
 def test_sigterm_stops_cleanly(start_server, tmp_path, heavy_doc):
     """SIGTERM: the API stops, the workers finish or hand back their jobs, exit status 0."""
     data = tmp_path / "data"

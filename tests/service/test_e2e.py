@@ -45,6 +45,7 @@ def direct_renders():
 
 
 @pytest.mark.parametrize("name", ["brass-sphere.json", "spheres-floor.json"])
+@pytest.mark.slow
 def test_example_renders_like_direct(http, direct_renders, name):
     doc = example(name)
     r = post(http, doc)
@@ -68,6 +69,7 @@ def test_example_renders_like_direct(http, direct_renders, name):
     np.testing.assert_allclose(pixels, expected, rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_every_format_has_its_content_type(http):
     job = wait_job(http, post(http, example("brass-sphere.json", 32, 24)).json()["id"])
     for fmt, content_type in [
@@ -117,6 +119,7 @@ def _raw_request(port: int, head: bytes, chunks, limit_bytes: int) -> tuple[byte
     return answer, sent, finished
 
 
+@pytest.mark.slow
 def test_bad_input_over_http(server, http):
     """Each bad request gets the right 4xx with a useful message; nothing is queued; the server stays up."""
     before = len(all_jobs(http))
@@ -169,6 +172,7 @@ def test_bad_input_over_http(server, http):
     assert len(all_jobs(http)) == before
 
 
+@pytest.mark.slow
 def test_cancel_over_http(http, heavy_doc):
     heavy = post(http, heavy_doc).json()
     queued = post(http, example("brass-sphere.json", 32, 24)).json()
@@ -191,6 +195,7 @@ def test_cancel_over_http(http, heavy_doc):
     assert http.delete(f"/v1/jobs/{after['id']}").status_code == 409  # finished: unchanged
 
 
+@pytest.mark.slow
 def test_progress_is_reported(http, heavy_doc):
     job = post(http, heavy_doc).json()
     seen = set()
@@ -216,6 +221,7 @@ def run_cli(*args: str, env=None) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_cli_submit_wait_and_jobs(server, tmp_path, direct_renders):
     doc = example("spheres-floor.json", 64, 36)
     scene = tmp_path / "scene.json"
@@ -244,6 +250,7 @@ def test_public_bind_needs_token(tmp_path):
     assert r.returncode == 2 and "without an API token" in r.stderr
 
 
+@pytest.mark.slow
 def test_auth_and_image_expiry(start_server, tmp_path):
     server = start_server(
         token="t0ken",
@@ -272,6 +279,7 @@ def test_auth_and_image_expiry(start_server, tmp_path):
     assert r.returncode == 1 and "401" in r.stderr
 
 
+@pytest.mark.slow
 def test_dead_worker_is_restarted(server, http):
     (old,) = server.worker_pids()
     os.kill(old, signal.SIGKILL)
