@@ -1,6 +1,5 @@
 # Brass: the API or a render worker (the same image; compose.yaml runs both).
-# Its steps are the README's install. Docker does not run in CI: scripts/check-dockerfile
-# runs the apt and pip steps below in a fresh virtual environment instead.
+# Its steps are the README's install; CI builds and runs it (scripts/check-container).
 FROM debian:bookworm-slim
 
 # System packages: Python, and Debian's PoCL (the OpenCL CPU device, with its clang).
@@ -13,6 +12,12 @@ ENV PATH=/opt/brass/bin:$PATH
 
 WORKDIR /src
 COPY . /src
+# Optional, for a build without PyPI (an air-gapped farm, or CI): pip reads these as
+# PIP_NO_INDEX / PIP_FIND_LINKS, e.g. --build-arg PIP_NO_INDEX=1
+# --build-arg PIP_FIND_LINKS=http://127.0.0.1:8765/ (a wheelhouse made with
+# `pip wheel '.[postgres]' 'setuptools>=68' -w DIR`, served over the host network).
+ARG PIP_NO_INDEX
+ARG PIP_FIND_LINKS
 RUN pip install --no-cache-dir '.[postgres]'
 
 # Caches only (kernel builds, converted images): the job store and the images are
