@@ -99,7 +99,8 @@ def _fuzz_operation(operation, mode, base_url, headers, checks, counts, failures
                 for error in response.json().get("errors", []) if response.status_code == 422 else []:  # fmt: skip
                     if not SEMANTIC_RULES.search(error["message"]):
                         where = re.sub(r"\[\d+\]", "[i]", error["path"])
-                        where = re.sub(r"^materials\.[^.]*", "materials.NAME", where)
+                        if where.startswith("materials."):  # names are free text, dots too
+                            where = "materials.*"
                         what = error["message"].partition(", got")[0][:80]
                         key = f"{operation.label}: schema-valid scene refused: {where}: {what}"
                         failures.setdefault(key, f"{_curl(case, headers)}\n    at {error['path']}")
