@@ -1,7 +1,7 @@
 # PostgreSQL, one API and N render workers:
 #   BRASS_TOKEN=$(openssl rand -hex 16) docker compose up --build --scale worker=4
 #   curl -H "Authorization: Bearer $BRASS_TOKEN" localhost:8000/v1/workers
-# (Docker does not run in CI; scripts/check-dockerfile checks the Dockerfile's steps.)
+# (CI builds the image and runs an API and two workers from it: scripts/check-container.)
 name: brass
 
 x-brass: &brass
