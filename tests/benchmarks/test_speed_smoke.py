@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import math
 
-import pytest
-
 from benchmarks import speed
 
 
@@ -30,7 +28,6 @@ def test_object_scaling_tiny(renderer, tmp_path):
     assert all(r["width"] * r["height"] > 0 and _finite_positive(r["kernel"]) for r in res)
     assert len(speed.resolution_table(res)) == 2 + len(res)
 
-    pytest.importorskip("matplotlib")  # the project's `bench` extra
     png = speed.plot(rows, res, tmp_path / "scaling.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
