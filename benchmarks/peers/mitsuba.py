@@ -83,72 +83,88 @@ def scene_dict(doc: dict, bsdf: str = "diffuse") -> dict:
     import mitsuba as mi
 
     T = mi.ScalarTransform4f
-    cam = doc["camera"]
     out: dict = {
         "type": "scene",
         "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
-        "sensor": {
-            "type": "perspective",
-            "fov": cam.get("fov_y", 45),
-            "fov_axis": "y",
-            "to_world": T().look_at(
-                origin=cam["position"], target=cam["look_at"], up=cam.get("up", [0, 1, 0])
-            ),
-            "sampler": {"type": "independent", "sample_count": 1},
-            "film": {
-                "type": "hdrfilm",
-                "width": cam["width"],
-                "height": cam["height"],
-                "rfilter": {"type": "box"},
-                "pixel_format": "rgb",
-            },
+        "sensor": _sensor(doc["camera"], T),
+    }
+    for i, o in enumerate(doc["objects"]):
+        out[f"o{i}"] = _shape(i, o, T)
+    for name in {o["material"] for o in doc["objects"]}:
+        out[f"m_{name}"] = {"type": "twosided", "id": f"m_{name}", "bsdf": _bsdf(doc, name, bsdf)}
+    centre = _centre(doc)
+    for i, light in enumerate(doc.get("lights", [])):
+        out[f"l{i}"] = _emitter(light, centre)
+    return out
+
+
+def _sensor(cam: dict, T) -> dict:
+    """A perspective camera with the Brass camera's frame, one sample a pixel."""
+    return {
+        "type": "perspective",
+        "fov": cam.get("fov_y", 45),
+        "fov_axis": "y",
+        "to_world": T().look_at(
+            origin=cam["position"], target=cam["look_at"], up=cam.get("up", [0, 1, 0])
+        ),
+        "sampler": {"type": "independent", "sample_count": 1},
+        "film": {
+            "type": "hdrfilm",
+            "width": cam["width"],
+            "height": cam["height"],
+            "rfilter": {"type": "box"},
+            "pixel_format": "rgb",
         },
     }
+
+
+def _centre(doc: dict) -> list[float]:
+    """The mean of the spheres' centres (the origin without spheres): where the
+    point lights' intensity is matched."""
     spheres = [o for o in doc["objects"] if o["type"] == "sphere"]
-    centre = (
-        [sum(o["center"][i] for o in spheres) / len(spheres) for i in range(3)]
-        if spheres
-        else [0.0, 0.0, 0.0]
-    )
-    bsdfs = {}
-    for name in {o["material"] for o in doc["objects"]}:
-        kd = _material(doc, name)["diffuse"]
-        if bsdf == "diffuse":
-            bsdfs[name] = {"type": "diffuse", "reflectance": {"type": "rgb", "value": kd}}
-        else:
-            bsdfs[name] = {
-                "type": "roughplastic",
-                "diffuse_reflectance": {"type": "rgb", "value": kd},
-                "alpha": 0.2,
-            }
-    for i, o in enumerate(doc["objects"]):
-        ref = {"type": "ref", "id": f"m_{o['material']}"}
-        if o["type"] == "sphere":
-            out[f"o{i}"] = {"type": "sphere", "center": o["center"], "radius": o["radius"],
-                            "bsdf": ref}  # fmt: skip
-        elif o["type"] == "plane":
-            n = o["normal"]
-            length = math.sqrt(sum(c * c for c in n))
-            n = [c / length for c in n]
-            # A rectangle is the z = 0 square [-1, 1]²: scale it, turn +z to n, move it
-            to_world = T().translate(o["point"]) @ T().look_at(
-                origin=[0, 0, 0], target=n, up=[0, 0, 1] if abs(n[2]) < 0.9 else [1, 0, 0]
-            ) @ T().scale([1e3, 1e3, 1])  # fmt: skip
-            out[f"o{i}"] = {"type": "rectangle", "to_world": to_world, "bsdf": ref}
-        else:
-            raise ValueError(f"objects[{i}]: {o['type']} is not translated to Mitsuba")
-    for name, b in bsdfs.items():
-        out[f"m_{name}"] = {"type": "twosided", "id": f"m_{name}", "bsdf": b}
-    for i, light in enumerate(doc.get("lights", [])):
-        colour = [c * light.get("intensity", 1.0) for c in light.get("color", [1, 1, 1])]
-        if light["type"] == "point":
-            d2 = sum(c * c for c in _sub(light["position"], centre))
-            out[f"l{i}"] = {"type": "point", "position": light["position"],
-                            "intensity": {"type": "rgb", "value": [c * math.pi * d2 for c in colour]}}  # fmt: skip
-        else:
-            out[f"l{i}"] = {"type": "directional", "direction": light["direction"],
-                            "irradiance": {"type": "rgb", "value": [c * math.pi for c in colour]}}  # fmt: skip
-    return out
+    if not spheres:
+        return [0.0, 0.0, 0.0]
+    return [sum(o["center"][i] for o in spheres) / len(spheres) for i in range(3)]
+
+
+def _bsdf(doc: dict, name: str, bsdf: str) -> dict:
+    """The BSDF of material ``name``: its K_d, bare or under a rough coat."""
+    kd = _material(doc, name)["diffuse"]
+    if bsdf == "diffuse":
+        return {"type": "diffuse", "reflectance": {"type": "rgb", "value": kd}}
+    return {
+        "type": "roughplastic",
+        "diffuse_reflectance": {"type": "rgb", "value": kd},
+        "alpha": 0.2,
+    }
+
+
+def _shape(i: int, o: dict, T) -> dict:
+    """Object ``i`` (a sphere or a plane) as a Mitsuba shape."""
+    ref = {"type": "ref", "id": f"m_{o['material']}"}
+    if o["type"] == "sphere":
+        return {"type": "sphere", "center": o["center"], "radius": o["radius"], "bsdf": ref}
+    if o["type"] == "plane":
+        n = o["normal"]
+        length = math.sqrt(sum(c * c for c in n))
+        n = [c / length for c in n]
+        # A rectangle is the z = 0 square [-1, 1]²: scale it, turn +z to n, move it
+        to_world = T().translate(o["point"]) @ T().look_at(
+            origin=[0, 0, 0], target=n, up=[0, 0, 1] if abs(n[2]) < 0.9 else [1, 0, 0]
+        ) @ T().scale([1e3, 1e3, 1])  # fmt: skip
+        return {"type": "rectangle", "to_world": to_world, "bsdf": ref}
+    raise ValueError(f"objects[{i}]: {o['type']} is not translated to Mitsuba")
+
+
+def _emitter(light: dict, centre: list[float]) -> dict:
+    """A point or directional emitter whose diffuse term matches Brass's at ``centre``."""
+    colour = [c * light.get("intensity", 1.0) for c in light.get("color", [1, 1, 1])]
+    if light["type"] == "point":
+        d2 = sum(c * c for c in _sub(light["position"], centre))
+        return {"type": "point", "position": light["position"],
+                "intensity": {"type": "rgb", "value": [c * math.pi * d2 for c in colour]}}  # fmt: skip
+    return {"type": "directional", "direction": light["direction"],
+            "irradiance": {"type": "rgb", "value": [c * math.pi for c in colour]}}  # fmt: skip
 
 
 def main(argv=None) -> int:
