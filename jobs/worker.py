@@ -46,9 +46,11 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
-from jobs.images import ImageStore, NotOwned, open_image_store
+from jobs.images import ImageStore, NotOwned
 from jobs.models import Claim
-from jobs.storage import image_dirs, is_storage_error, storage_problem
+from jobs.startup import open_images, open_store
+from jobs.storage import image_dirs, is_storage_error
+from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
 from kernels.render import RenderCancelled, Renderer, RenderError
 from kernels.scene import SceneError, SceneLimits, parse_scene
@@ -63,6 +65,21 @@ def _default_worker_id() -> str:
 
 
 class Worker:
+    """One render worker (see the module's notes); the options:
+
+    ``heartbeat_seconds``: how often the lease thread looks at the job while it
+    renders (default ``min(0.25, lease_seconds / 4)``): a heartbeat write when the
+    progress changed or a third of the lease passed, else a cheap ownership read.
+    ``storage_backoff_seconds``: after a storage fault the job waits this long,
+    doubling with each fault up to ``max_storage_backoff_seconds``; the worker probes
+    its storage as often (:class:`jobs.storage_health.StorageHealth`).
+    ``image_ttl_seconds``: when set, the idle worker runs the housekeeping pass
+    (:func:`jobs.housekeeping.sweep_images`: expired images, orphans, old jobs) every
+    ``sweep_seconds``. ``renderer``: use this one instead of opening ``device``.
+    ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
+    worker looks for work it was not told about (default ``max(2, poll_seconds)``).
+    """
+
     def __init__(
         self,
         store: JobStore,
@@ -83,18 +100,6 @@ class Worker:
         storage_backoff_seconds: float = 1.0,
         max_storage_backoff_seconds: float = 300.0,
     ):
-        """``heartbeat_seconds``: how often the lease thread looks at the job while
-        it renders (default ``min(0.25, lease_seconds / 4)``): a heartbeat write
-        when the progress changed or a third of the lease passed, else a cheap
-        ownership read. ``storage_backoff_seconds``: after a storage fault the job
-        waits this long, doubling with each fault up to
-        ``max_storage_backoff_seconds``; the worker probes its storage as often.
-        ``image_ttl_seconds``: when set, the idle worker runs the housekeeping
-        pass (:func:`jobs.housekeeping.sweep_images`: expired images, orphans, old
-        jobs) every ``sweep_seconds``.
-        ``renderer``: use this one instead of opening ``device``.
-        ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
-        worker looks for work it was not told about (default ``max(2, poll_seconds)``)."""
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
         self.store = store
@@ -111,11 +116,13 @@ class Worker:
         self.shutdown_grace = float(shutdown_grace)
         self.image_ttl_seconds = image_ttl_seconds
         self.sweep_seconds = sweep_seconds
-        self.storage_backoff_seconds = float(storage_backoff_seconds)
-        self.max_storage_backoff_seconds = float(max_storage_backoff_seconds)
-        self.storage_problem: str | None = None  # set while storage is faulty
-        self._storage_faults = 0  # probes failed in a row
-        self._next_storage_probe = 0.0
+        self._storage = StorageHealth(
+            lambda: image_dirs(self.images),
+            lambda problem: self.store.worker_problem(self.worker_id, problem),
+            base_seconds=storage_backoff_seconds,
+            max_seconds=max_storage_backoff_seconds,
+            name=self.worker_id,
+        )
         self.idle_poll_seconds = (
             max(2.0, self.poll_seconds) if idle_poll_seconds is None else idle_poll_seconds
         )
@@ -173,7 +180,7 @@ class Worker:
         """Claim and process one job; False if the queue was empty (or, while the
         worker's storage is faulty, if it still fails its probe)."""
         renderer = self.renderer  # open the device before taking a job
-        if not self._storage_ok():
+        if not self._storage.ok():
             return False
         claim = self.store.claim(self.worker_id, self.lease_seconds)
         if claim is None:
@@ -299,8 +306,8 @@ class Worker:
             claim.job.id,
             claim.attempt,
             error=f"waiting for storage (no attempt used): {problem}",
-            base_seconds=self.storage_backoff_seconds,
-            max_seconds=self.max_storage_backoff_seconds,
+            base_seconds=self._storage.base_seconds,
+            max_seconds=self._storage.max_seconds,
         )
         log.warning(
             "worker %s: job %s handed back for %s s: %s",
@@ -309,32 +316,12 @@ class Worker:
             "?" if delay is None else f"{delay:g}",
             problem,
         )
-        self._storage_faults = 0
-        self._set_storage_problem(problem)
+        self._storage.fault(problem)
 
-    def _set_storage_problem(self, problem: str | None) -> None:
-        if problem is not None:
-            delay = self.storage_backoff_seconds * 2.0 ** min(self._storage_faults, 30)
-            self._next_storage_probe = time.monotonic() + min(
-                delay, self.max_storage_backoff_seconds
-            )
-            self._storage_faults += 1
-        if problem != self.storage_problem:
-            self.store.worker_problem(self.worker_id, problem)
-            self.storage_problem = problem
-            if problem is None:
-                log.info("worker %s: storage writable again", self.worker_id)
-                self._storage_faults = 0
-
-    def _storage_ok(self) -> bool:
-        """True unless the storage was faulty and still fails its probe (looked at no
-        more often than the back-off allows)."""
-        if self.storage_problem is None:
-            return True
-        if time.monotonic() < self._next_storage_probe:
-            return False
-        self._set_storage_problem(storage_problem(image_dirs(self.images)))
-        return self.storage_problem is None
+    @property
+    def storage_problem(self) -> str | None:
+        """What is wrong with this worker's storage; None while it is writable."""
+        return self._storage.problem
 
     # -- the loop ------------------------------------------------------------------
 
@@ -452,52 +439,12 @@ def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
             format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
         )
     stop = kw.pop("stop", None)
-    store = _open_store(database_url, stop)
+    store = open_store(database_url, stop)
     if store is None:
         return
     try:
-        images = _open_images(store, data_dir, stop)
+        images = open_images(store, data_dir, stop)
         if images is not None:
             Worker(store, images, **kw).run_forever(stop)
     finally:
         store.close()
-
-
-def _open_images(store: JobStore, data_dir: str, stop=None):
-    """``open_image_store``, waiting (no job claimed) while the data directory cannot
-    be written (a volume not mounted yet, a file in the way): a storage fault is the
-    host's, so the worker waits instead of exiting. None if ``stop`` was set."""
-    return _keep_trying(
-        "the image store", lambda: open_image_store(store, data_dir), OSError, stop,
-        first=1.0, cap=30.0,
-    )  # fmt: skip
-
-
-def _open_store(database_url: str, stop=None, wait_seconds: float = 120.0) -> JobStore | None:
-    """Open (and migrate) the job store, waiting up to ``wait_seconds`` for a database
-    that is not up yet (a worker started beside a PostgreSQL that is starting or
-    restarting). None if ``stop`` was set meanwhile."""
-    return _keep_trying(
-        "the job store", lambda: JobStore(database_url), SQLAlchemyError, stop,
-        first=0.5, cap=5.0, wait_seconds=wait_seconds,
-    )  # fmt: skip
-
-
-def _keep_trying(what, open_fn, errors, stop, *, first, cap, wait_seconds=None):
-    """``open_fn()``, again after ``errors`` with a doubling delay (``first`` up to
-    ``cap`` s), for up to ``wait_seconds`` (None: forever; then the error is raised).
-    None if ``stop`` (an event) was set meanwhile."""
-    deadline = None if wait_seconds is None else time.monotonic() + wait_seconds
-    delay = first
-    while True:
-        try:
-            return open_fn()
-        except errors as exc:
-            if deadline is not None and time.monotonic() + delay > deadline:
-                raise
-            log.warning("cannot open %s (%s); again in %.1f s", what, exc, delay)
-            if stop is not None and stop.wait(delay):
-                return None
-            if stop is None:
-                time.sleep(delay)
-            delay = min(delay * 2, cap)

@@ -152,14 +152,14 @@ def test_a_worker_starting_on_broken_storage_waits_for_it(data_dir):
     """SQLite: the images are files in the data directory."""
     import threading
 
+    from jobs.startup import open_images
     from jobs.store import JobStore
-    from jobs.worker import _open_images
 
     data_dir.mkdir(parents=True, exist_ok=True)
     (data_dir / "images").mkdir()
     with JobStore(f"sqlite:///{data_dir}/jobs.db") as live, broken(data_dir / "images"):
         got, stop = [], threading.Event()
-        thread = threading.Thread(target=lambda: got.append(_open_images(live, data_dir, stop)))
+        thread = threading.Thread(target=lambda: got.append(open_images(live, data_dir, stop)))
         thread.start()
         time.sleep(0.3)
         assert thread.is_alive()  # waiting, not crashed
