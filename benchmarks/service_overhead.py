@@ -132,6 +132,31 @@ def p95(values: list[float]) -> float:
 
 
 def main() -> int:
+    args = parse_args()
+    small = scene(64, 64)
+    rows: list[tuple[str, str]] = []
+    with tempfile.TemporaryDirectory(prefix="brass-bench-") as tmp:
+        tmp = Path(tmp)
+        # 1. overhead per job, and 3. the large image, on one server with one worker
+        server = Server(tmp / "one", 1, args.poll_seconds)
+        try:
+            rows += overhead_rows(server, small, args.jobs, args.client_poll)
+            if not args.skip_large:
+                rows += large_image(server, args.client_poll)
+        finally:
+            server.close()
+        # 2. throughput with 1 and 2 workers
+        for workers in (1, 2):
+            server = Server(tmp / f"tp{workers}", workers, args.poll_seconds)
+            try:
+                rows += throughput_rows(server, workers, small, args.jobs, args.client_poll)
+            finally:
+                server.close()
+    print_table(rows, args)
+    return 0
+
+
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--jobs", type=int, default=200, help="jobs per measurement (default 200)")
     parser.add_argument(
@@ -146,68 +171,57 @@ def main() -> int:
     parser.add_argument(
         "--skip-large", action="store_true", help="leave out the 1920×1080 comparison"
     )
-    args = parser.parse_args()
+    return parser.parse_args()
 
-    small = scene(64, 64)
-    rows: list[tuple[str, str]] = []
-    with tempfile.TemporaryDirectory(prefix="brass-bench-") as tmp:
-        tmp = Path(tmp)
 
-        # 1. overhead per job, and 3. the large image, on one server with one worker
-        server = Server(tmp / "one", 1, args.poll_seconds)
-        try:
-            for _ in range(3):  # warm-up: kernel builds, PoCL cache, first connections
-                server.round_trip(small, args.client_poll)
-            overheads, totals, renders = [], [], []
-            for _ in range(args.jobs):
-                total, job = server.round_trip(small, args.client_poll)
-                totals.append(total)
-                renders.append(job["stats"]["render_seconds"])
-                overheads.append(total - job["stats"]["render_seconds"])
-            rows += [
-                ("64×64: POST → PNG, median", f"{statistics.median(totals) * 1e3:.1f} ms"),
-                ("64×64: render_seconds, median", f"{statistics.median(renders) * 1e3:.1f} ms"),
-                (
-                    "64×64: overhead (total − render), median",
-                    f"{statistics.median(overheads) * 1e3:.1f} ms",
-                ),
-                ("64×64: overhead, p95", f"{p95(overheads) * 1e3:.1f} ms"),
-            ]
-            if not args.skip_large:
-                rows += large_image(server, args.client_poll)
-        finally:
-            server.close()
+def overhead_rows(server: Server, small: bytes, jobs: int, client_poll: float):
+    """``jobs`` small jobs one after another (after 3 to warm up): the time from POST
+    to PNG against the job's own render time."""
+    for _ in range(3):  # warm-up: kernel builds, PoCL cache, first connections
+        server.round_trip(small, client_poll)
+    overheads, totals, renders = [], [], []
+    for _ in range(jobs):
+        total, job = server.round_trip(small, client_poll)
+        totals.append(total)
+        renders.append(job["stats"]["render_seconds"])
+        overheads.append(total - job["stats"]["render_seconds"])
+    return [
+        ("64×64: POST → PNG, median", f"{statistics.median(totals) * 1e3:.1f} ms"),
+        ("64×64: render_seconds, median", f"{statistics.median(renders) * 1e3:.1f} ms"),
+        (
+            "64×64: overhead (total − render), median",
+            f"{statistics.median(overheads) * 1e3:.1f} ms",
+        ),
+        ("64×64: overhead, p95", f"{p95(overheads) * 1e3:.1f} ms"),
+    ]
 
-        # 2. throughput with 1 and 2 workers
-        for workers in (1, 2):
-            server = Server(tmp / f"tp{workers}", workers, args.poll_seconds)
-            try:
-                for _ in range(2 * workers):
-                    server.round_trip(small, args.client_poll)
-                t0 = time.perf_counter()
-                jobs = [server.submit(small) for _ in range(args.jobs)]
-                submitted = time.perf_counter() - t0
-                done = [server.wait(job, 0.02) for job in jobs]
-                elapsed = time.perf_counter() - t0
-            finally:
-                server.close()
-            busy = sum(j["stats"]["render_seconds"] for j in done)
-            first = min(_time(j["started_at"]) for j in done)
-            last = max(_time(j["finished_at"]) for j in done)
-            w = f"{workers} worker{'s' if workers > 1 else ''}"
-            rows += [
-                (f"64×64, {w}: jobs/s, first POST → last done", f"{args.jobs / elapsed:.1f}"),
-                (
-                    f"64×64, {w}: jobs/s, first start → last finish",
-                    f"{args.jobs / (last - first):.1f}",
-                ),
-                (f"64×64, {w}: the {args.jobs} POSTs took", f"{submitted:.2f} s"),
-                (
-                    f"64×64, {w}: rendering's share of worker time",
-                    f"{busy / elapsed / workers * 100:.0f} %",
-                ),
-            ]
 
+def throughput_rows(server: Server, workers: int, small: bytes, jobs: int, client_poll: float):
+    """``jobs`` small jobs submitted at once to a server with ``workers`` workers (after
+    two a worker to warm up): jobs per second and how busy the workers were."""
+    for _ in range(2 * workers):
+        server.round_trip(small, client_poll)
+    t0 = time.perf_counter()
+    submitted_jobs = [server.submit(small) for _ in range(jobs)]
+    submitted = time.perf_counter() - t0
+    done = [server.wait(job, 0.02) for job in submitted_jobs]
+    elapsed = time.perf_counter() - t0
+    busy = sum(j["stats"]["render_seconds"] for j in done)
+    first = min(_time(j["started_at"]) for j in done)
+    last = max(_time(j["finished_at"]) for j in done)
+    w = f"{workers} worker{'s' if workers > 1 else ''}"
+    return [
+        (f"64×64, {w}: jobs/s, first POST → last done", f"{jobs / elapsed:.1f}"),
+        (f"64×64, {w}: jobs/s, first start → last finish", f"{jobs / (last - first):.1f}"),
+        (f"64×64, {w}: the {jobs} POSTs took", f"{submitted:.2f} s"),
+        (
+            f"64×64, {w}: rendering's share of worker time",
+            f"{busy / elapsed / workers * 100:.0f} %",
+        ),
+    ]
+
+
+def print_table(rows: list[tuple[str, str]], args: argparse.Namespace) -> None:
     width = max(len(r[0]) for r in rows)
     print(
         f"\nbrass service overhead ({args.jobs} jobs, worker poll {args.poll_seconds} s, client poll {args.client_poll} s)"
@@ -216,7 +230,6 @@ def main() -> int:
     print(f"{'-' * width}  {'-' * 20}")
     for name, value in rows:
         print(f"{name.ljust(width)}  {value}")
-    return 0
 
 
 def large_image(server: Server, client_poll: float) -> list[tuple[str, str]]:
