@@ -179,6 +179,14 @@ def _shadow_scene(look_at, shadows):
     return scene_doc(cam, objects, lights, materials, shadows=shadows)
 
 
+def _lit_floor_centre(doc) -> np.ndarray:
+    """By hand: the centre pixel of a ``_shadow_scene`` where its ray meets the floor,
+    lit by every light (no shadow)."""
+    o, d = camera_ray(doc["camera"], 16.5, 16.5)
+    p = add(o, mul(d, hit_plane(o, d, (0, -1, 0), (0, 1, 0))))
+    return phong(p, (0, 1, 0), d, doc["materials"]["floor"], doc["lights"])
+
+
 def test_shadow_is_exactly_ambient():
     # The centre pixel of an odd-sized image looks exactly along forward, at look_at.
     doc = _shadow_scene([0, -1, 1.05], shadows=True)
@@ -189,9 +197,7 @@ def test_shadow_is_exactly_ambient():
     np.testing.assert_allclose(img[16, 16], [0.1, 0.1, 0.1], rtol=0, atol=1e-12)
     # Shadows off: the same point is lit, by hand.
     img_off = render_reference(parse_scene(_shadow_scene([0, -1, 1.05], shadows=False)))
-    o, d = camera_ray(doc["camera"], 16.5, 16.5)
-    p = add(o, mul(d, hit_plane(o, d, (0, -1, 0), (0, 1, 0))))
-    expected = phong(p, (0, 1, 0), d, doc["materials"]["floor"], doc["lights"])
+    expected = _lit_floor_centre(doc)
     np.testing.assert_allclose(img_off[16, 16], expected, rtol=0, atol=TOL)
     assert expected[0] > 0.5
 
@@ -199,9 +205,7 @@ def test_shadow_is_exactly_ambient():
 def test_outside_shadow_is_lit():
     doc = _shadow_scene([0, -1, 3], shadows=True)
     img = render_reference(parse_scene(doc))
-    o, d = camera_ray(doc["camera"], 16.5, 16.5)
-    p = add(o, mul(d, hit_plane(o, d, (0, -1, 0), (0, 1, 0))))
-    expected = phong(p, (0, 1, 0), d, doc["materials"]["floor"], doc["lights"])
+    expected = _lit_floor_centre(doc)
     np.testing.assert_allclose(img[16, 16], expected, rtol=0, atol=TOL)
 
 
@@ -211,9 +215,7 @@ def test_light_beyond_blocker_only_segment_counts():
     doc["lights"][0]["position"] = [0, 0.5, 0.5]
     doc["objects"][0] = {"type": "sphere", "center": [0, 5, 0], "radius": 1, "material": "ball"}
     img = render_reference(parse_scene(doc))
-    o, d = camera_ray(doc["camera"], 16.5, 16.5)
-    p = add(o, mul(d, hit_plane(o, d, (0, -1, 0), (0, 1, 0))))
-    expected = phong(p, (0, 1, 0), d, doc["materials"]["floor"], doc["lights"])
+    expected = _lit_floor_centre(doc)
     np.testing.assert_allclose(img[16, 16], expected, rtol=0, atol=TOL)
 
 
