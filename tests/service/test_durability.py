@@ -62,6 +62,16 @@ def assert_all_succeeded_once(client, data_dir: Path, ids: list[str]) -> dict[st
     return by_job
 
 
+def one_worker_busy(start_server, data: Path, heavy_doc: dict, grace: str):
+    """A server with one worker and ``BRASS_SHUTDOWN_GRACE_SECONDS=grace``, rendering a
+    heavy job with two small ones queued behind it: (server, job ids, worker pids)."""
+    server = start_server(data, workers=1, env={"BRASS_SHUTDOWN_GRACE_SECONDS": grace})
+    client = server.client()
+    ids = submit_mix(client, heavy_doc, heavy=1, small=2)
+    wait_running(client, ids, 1)
+    return server, ids, server.worker_pids()
+
+
 @pytest.mark.slow
 def test_sigkill_everything_loses_no_job(start_server, tmp_path, heavy_doc):
     """A crash: the server and its workers die at once, leases are left behind."""
@@ -85,11 +95,7 @@ def test_sigkill_everything_loses_no_job(start_server, tmp_path, heavy_doc):
 def test_sigkill_server_only_workers_hand_back(start_server, tmp_path, heavy_doc):
     """SIGKILL of ``brass serve`` alone: its workers see it gone, hand back and exit."""
     data = tmp_path / "data"
-    server = start_server(data, workers=1, env={"BRASS_SHUTDOWN_GRACE_SECONDS": "0"})
-    client = server.client()
-    ids = submit_mix(client, heavy_doc, heavy=1, small=2)
-    wait_running(client, ids, 1)
-    workers = server.worker_pids()
+    server, ids, workers = one_worker_busy(start_server, data, heavy_doc, grace="0")
     assert len(workers) == 1
     server.proc.kill()
     server.proc.wait(timeout=10)
@@ -105,11 +111,7 @@ def test_sigkill_server_only_workers_hand_back(start_server, tmp_path, heavy_doc
 def test_sigterm_stops_cleanly(start_server, tmp_path, heavy_doc):
     """SIGTERM: the API stops, the workers finish or hand back their jobs, exit status 0."""
     data = tmp_path / "data"
-    server = start_server(data, workers=1, env={"BRASS_SHUTDOWN_GRACE_SECONDS": "0.2"})
-    client = server.client()
-    ids = submit_mix(client, heavy_doc, heavy=1, small=2)
-    wait_running(client, ids, 1)
-    workers = server.worker_pids()
+    server, ids, workers = one_worker_busy(start_server, data, heavy_doc, grace="0.2")
     t0 = time.monotonic()
     assert server.stop(timeout=30) == 0
     assert time.monotonic() - t0 < 15
