@@ -88,10 +88,11 @@ def scene_dict(doc: dict, bsdf: str = "diffuse") -> dict:
         "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0},
         "sensor": _sensor(doc["camera"], T),
     }
+    bsdfs = {name: _bsdf(doc, name, bsdf) for name in {o["material"] for o in doc["objects"]}}
     for i, o in enumerate(doc["objects"]):
         out[f"o{i}"] = _shape(i, o, T)
-    for name in {o["material"] for o in doc["objects"]}:
-        out[f"m_{name}"] = {"type": "twosided", "id": f"m_{name}", "bsdf": _bsdf(doc, name, bsdf)}
+    for name, b in bsdfs.items():
+        out[f"m_{name}"] = {"type": "twosided", "id": f"m_{name}", "bsdf": b}
     centre = _centre(doc)
     for i, light in enumerate(doc.get("lights", [])):
         out[f"l{i}"] = _emitter(light, centre)
