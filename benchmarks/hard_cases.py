@@ -618,7 +618,7 @@ def _surface_keys(scene: Scene, prims: _Primitives) -> np.ndarray:
     """
     keys: list[tuple] = []
     for i, obj in enumerate(scene.objects):
-        count = len(obj.triangles()) if obj.type == "mesh" else 1
+        count = len(obj.triangle_array()) if obj.type == "mesh" else 1
         for _ in range(count):
             kind, geom, _ = prims.items[len(keys)]
             if obj.type == "mesh":
@@ -664,8 +664,7 @@ def path_signature(scene: Scene) -> np.ndarray:
         if len(alive) == 0:
             break
         p = o + t[:, None] * d
-        n = prims.normals(p, index)
-        n = np.where((_dot(n, d) > 0)[:, None], -n, n)
+        _, n = prims.normals(o, d, p, index)  # the shading normal, facing the ray
         for is_point, value in lights:
             bits = np.zeros(len(pix), np.int64)
             if is_point:
