@@ -35,7 +35,7 @@ __all__ = [
 ]
 
 # Kinds of primitive in a hit record; primary_hits writes kind << HIT_KIND_SHIFT | index
-KINDS = {"KIND_NONE": 0, "KIND_SPHERE": 1, "KIND_PLANE": 2, "KIND_TRIANGLE": 3}
+KINDS = {"KIND_NONE": 0, "KIND_SPHERE": 1, "KIND_PLANE": 2, "KIND_TRIANGLE": 3, "KIND_ELLIPSOID": 4}
 HIT_KIND_SHIFT = 28
 
 # Shadow rays end at (1 - SHADOW_EPSILON) * distance (pbrt's ShadowEpsilon)
@@ -99,12 +99,16 @@ def _params(spec: str) -> tuple[Param, ...]:
     return tuple(Param(*item.split(":")) for item in spec.split())
 
 
-# Geometry: per kind its primitives, their materials and count; spheres and
-# triangles also their BVH (boxes, links), unused by the brute-force build
+# Geometry: per kind its primitives, their materials and count; spheres,
+# ellipsoids and triangles also their BVH (boxes, links), unused by the
+# brute-force build; then the triangles' corner normals (n_normals rows of 3,
+# 0 when the scene has none)
 GEOMETRY = _params(
     "spheres:real4 sphere_mat:int n_spheres:count sphere_box:real4 sphere_link:int2 "
     "planes:real4 plane_mat:int n_planes:count "
-    "triangles:real4 triangle_mat:int n_triangles:count triangle_box:real4 triangle_link:int2"
+    "triangles:real4 triangle_mat:int n_triangles:count triangle_box:real4 triangle_link:int2 "
+    "ellipsoids:real4 ellipsoid_mat:int n_ellipsoids:count ellipsoid_box:real4 "
+    "ellipsoid_link:int2 triangle_normals:real4 n_normals:count"
 )
 RENDER = GEOMETRY + _params(
     "materials:real4 lights:real4 n_lights:count camera:real4 width:count height:count "

@@ -2,8 +2,12 @@
 
 :func:`pack_scene` flattens the parsed models (camera-relative in float64 for
 the robust variant); :func:`device_scene` rounds them to the kernel's
-precision and, for the packet builds, orders spheres and triangles by their
-BVHs.  The array names are the kernel's parameter names (:mod:`kernels.abi`).
+precision and, for the packet builds, orders spheres, ellipsoids and
+triangles by their BVHs.  The array names are the kernel's parameter names
+(:mod:`kernels.abi`).
+
+Everything per primitive is whole-array numpy: the only Python loop runs
+over the document's objects (a mesh of a million faces is one step of it).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ class Packed:
     sphere_mat: np.ndarray
     planes: np.ndarray  # (2n, 4) point, unit normal
     plane_mat: np.ndarray
-    triangles: np.ndarray  # (3n, 4) v0, e1, e2
+    triangles: np.ndarray  # (3n, 4) v0, e1, e2 (w: the unit normal)
     triangle_mat: np.ndarray
     materials: np.ndarray  # (3m, 4)
     lights: np.ndarray  # (2l, 4)
@@ -36,6 +40,13 @@ class Packed:
     sphere_ids: np.ndarray  # flattened document index of each sphere
     plane_ids: np.ndarray
     triangle_ids: np.ndarray
+    # (3n, 4) the rows of A⁻¹ (w: b) of each ellipsoid {A u + b : |u| = 1}
+    ellipsoids: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    ellipsoid_mat: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    ellipsoid_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    # (3n, 4) unit corner normals per triangle (w 1), or w 0 for a flat face;
+    # empty when no triangle of the scene has vertex normals
+    triangle_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
 
 def _unit(v) -> np.ndarray:
@@ -63,64 +74,112 @@ class _Materials:
 
 @dataclass
 class _Primitives:
-    """Plain tuples per kind, collected in one pass; the arithmetic is vectorised later."""
+    """Per kind, the rows (spheres, planes) or arrays (triangles) of each object in one pass."""
 
     spheres: list = field(default_factory=list)
     sphere_mat: list = field(default_factory=list)
     sphere_ids: list = field(default_factory=list)
+    ellipsoids: list = field(default_factory=list)  # (centre, radius, 3 x 4 transform)
+    ellipsoid_mat: list = field(default_factory=list)
+    ellipsoid_ids: list = field(default_factory=list)
     planes: list = field(default_factory=list)
     plane_mat: list = field(default_factory=list)
     plane_ids: list = field(default_factory=list)
-    tris: list = field(default_factory=list)
-    tri_mat: list = field(default_factory=list)
-    tri_ids: list = field(default_factory=list)
+    tris: list = field(default_factory=list)  # (k, 3, 3) float64 per object
+    normals: list = field(default_factory=list)  # (k, 3, 3) or None per object
+    tri_mat: list = field(default_factory=list)  # (material, count) per object
+    tri_ids: list = field(default_factory=list)  # (first flat id, count) per object
 
 
 def _collect(scene: Scene, materials: _Materials) -> _Primitives:
     out = _Primitives()
     flat = 0  # the primitive's number in document order, meshes expanded
     for obj in scene.objects:
-        if isinstance(obj, Sphere):
+        index = materials.index(obj.material)
+        if isinstance(obj, Sphere) and obj.transform is None:
             out.spheres.append((*obj.center, obj.radius))
-            out.sphere_mat.append(materials.index(obj.material))
+            out.sphere_mat.append(index)
             out.sphere_ids.append(flat)
-            flat += 1
+        elif isinstance(obj, Sphere):
+            out.ellipsoids.append((obj.center, obj.radius, obj.transform))
+            out.ellipsoid_mat.append(index)
+            out.ellipsoid_ids.append(flat)
         elif isinstance(obj, Plane):
             out.planes.append((*obj.point, *obj.normal))
-            out.plane_mat.append(materials.index(obj.material))
+            out.plane_mat.append(index)
             out.plane_ids.append(flat)
-            flat += 1
         else:
             assert isinstance(obj, (Mesh, Triangle))
-            faces = obj.triangles() if isinstance(obj, Mesh) else [obj.vertices]
-            index = materials.index(obj.material)
-            out.tris.extend(faces)
-            out.tri_mat.extend([index] * len(faces))
-            out.tri_ids.extend(range(flat, flat + len(faces)))
+            if isinstance(obj, Mesh):
+                faces, normals = obj.triangle_array(), obj.normal_array()
+            else:
+                faces, normals = obj.world_vertices()[None], None
+            out.tris.append(faces)
+            out.normals.append(normals)
+            out.tri_mat.append((index, len(faces)))
+            out.tri_ids.append((flat, len(faces)))
             flat += len(faces)
+            continue
+        flat += 1
     return out
 
 
-def _geometry(prims: _Primitives, shift: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(spheres, planes, triangles) in the kernel's layout, moved by -shift."""
+def _triangle_rows(prims: _Primitives, shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(triangles (3n, 4), corner normals (3n, 4) or (0, 4)) in the kernel's layout."""
+    if not prims.tris:
+        return np.zeros((0, 4)), np.zeros((0, 4))
+    v = np.concatenate(prims.tris)  # (n, 3 vertices, 3), world space, float64
+    tri = np.empty((len(v), 3, 4))
+    tri[:, 0, :3] = v[:, 0] - shift
+    np.subtract(v[:, 1], v[:, 0], out=tri[:, 1, :3])
+    np.subtract(v[:, 2], v[:, 0], out=tri[:, 2, :3])
+    n = np.cross(tri[:, 1, :3], tri[:, 2, :3])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    tri[:, :, 3] = n  # v0.w, e1.w, e2.w = n.x, n.y, n.z
+    if all(c is None for c in prims.normals):
+        return tri.reshape(-1, 4), np.zeros((0, 4))
+    corners = np.zeros((len(v), 3, 4))
+    start = 0
+    for faces, normals in zip(prims.tris, prims.normals, strict=True):
+        if normals is not None:
+            corners[start : start + len(faces), :, :3] = normals
+            corners[start : start + len(faces), :, 3] = 1.0
+        start += len(faces)
+    return tri.reshape(-1, 4), corners.reshape(-1, 4)
+
+
+def _ellipsoid_rows(prims: _Primitives, shift: np.ndarray) -> np.ndarray:
+    """(3n, 4): the rows of A⁻¹ and of b, for {M x + t : |x - c| = r} = {A u + b : |u| = 1}.
+
+    A = r M and b = M c + t - shift, in float64 before any rounding.
+    """
+    if not prims.ellipsoids:
+        return np.zeros((0, 4))
+    c = np.array([e[0] for e in prims.ellipsoids], np.float64)  # (n, 3)
+    r = np.array([e[1] for e in prims.ellipsoids], np.float64)  # (n,)
+    t = np.array([e[2] for e in prims.ellipsoids], np.float64)  # (n, 3, 4)
+    m = t[:, :, :3]
+    rows = np.empty((len(c), 3, 4))
+    rows[:, :, :3] = np.linalg.inv(m) / r[:, None, None]
+    rows[:, :, 3] = np.einsum("nij,nj->ni", m, c) + t[:, :, 3] - shift
+    return rows.reshape(-1, 4)
+
+
+def _sphere_rows(prims: _Primitives, shift: np.ndarray) -> np.ndarray:
     sph = np.zeros((len(prims.spheres), 4))
     if prims.spheres:
         sph[:] = prims.spheres
         sph[:, :3] -= shift
+    return sph
+
+
+def _plane_rows(prims: _Primitives, shift: np.ndarray) -> np.ndarray:
     pl = np.zeros((2 * len(prims.planes), 4))
     if prims.planes:
         raw = np.asarray(prims.planes, dtype=np.float64)
         pl[0::2, :3] = raw[:, :3] - shift
         pl[1::2, :3] = raw[:, 3:] / np.linalg.norm(raw[:, 3:], axis=1, keepdims=True)
-    tri = np.zeros((3 * len(prims.tris), 4))
-    if prims.tris:
-        v = np.asarray(prims.tris, dtype=np.float64)  # (n, 3 vertices, 3)
-        e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-        n = np.cross(e1, e2)
-        n /= np.linalg.norm(n, axis=1, keepdims=True)
-        tri[0::3, :3], tri[1::3, :3], tri[2::3, :3] = v[:, 0] - shift, e1, e2
-        tri[0::3, 3], tri[1::3, 3], tri[2::3, 3] = n[:, 0], n[:, 1], n[:, 2]
-    return sph, pl, tri
+    return pl
 
 
 def _light_rows(scene: Scene, shift: np.ndarray) -> list:
@@ -152,18 +211,30 @@ def _camera_rows(scene: Scene, eye: np.ndarray, shift: np.ndarray) -> list:
     ]
 
 
+def _runs(pairs: list) -> np.ndarray:
+    """(n, 2) int64 of a list of (value, count) pairs, one per object."""
+    return np.asarray(pairs, np.int64).reshape(-1, 2)
+
+
 def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
     """Flatten ``scene`` into float64 arrays for the kernel.
 
     With ``camera_relative`` every position is moved so that the camera sits
     at the origin, in float64 before any rounding to float32: what is near
-    the camera is then near the origin, where float32 is densest.
+    the camera is then near the origin, where float32 is densest.  Transforms
+    are applied here too (vertices, normals by (M⁻¹)ᵀ, ellipsoid maps).
     """
     eye = np.asarray(scene.camera.position, dtype=np.float64)
     shift = eye if camera_relative else np.zeros(3)
     materials = _Materials(scene)
     prims = _collect(scene, materials)
-    sph, pl, tri = _geometry(prims, shift)
+    tri, corners = _triangle_rows(prims, shift)
+    mat_runs, id_runs = _runs(prims.tri_mat), _runs(prims.tri_ids)
+    tri_mat = np.repeat(mat_runs[:, 0], mat_runs[:, 1]).astype(np.int32)
+    # Flat ids: each object's first id plus the face's number within it
+    counts = id_runs[:, 1]
+    starts = np.repeat(id_runs[:, 0] - (np.cumsum(counts) - counts), counts)
+    tri_ids = (starts + np.arange(int(counts.sum()))).astype(np.int32)
 
     def arr(x, width=4):
         return np.asarray(x, dtype=np.float64).reshape(-1, width)
@@ -172,9 +243,11 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
         return np.asarray(x, dtype=np.int32)
 
     return Packed(
-        sph, idx(prims.sphere_mat), pl, idx(prims.plane_mat), tri, idx(prims.tri_mat),
-        arr(materials.rows), arr(_light_rows(scene, shift)), arr(_camera_rows(scene, eye, shift)),
-        idx(prims.sphere_ids), idx(prims.plane_ids), idx(prims.tri_ids),
+        _sphere_rows(prims, shift), idx(prims.sphere_mat), _plane_rows(prims, shift), idx(prims.plane_mat),
+        tri, tri_mat, arr(materials.rows), arr(_light_rows(scene, shift)),
+        arr(_camera_rows(scene, eye, shift)), idx(prims.sphere_ids), idx(prims.plane_ids), tri_ids,
+        ellipsoids=_ellipsoid_rows(prims, shift), ellipsoid_mat=idx(prims.ellipsoid_mat),
+        ellipsoid_ids=idx(prims.ellipsoid_ids), triangle_normals=corners,
     )  # fmt: skip
 
 
@@ -187,6 +260,7 @@ class DeviceScene:
     plane_ids: np.ndarray
     triangle_ids: np.ndarray
     bvh_seconds: float
+    ellipsoid_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
 
 
 def _bvh_for(lo: np.ndarray, hi: np.ndarray, real) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -199,6 +273,22 @@ def _bvh_for(lo: np.ndarray, hi: np.ndarray, real) -> tuple[np.ndarray, np.ndarr
     return tree.order, boxes, tree.link
 
 
+def ellipsoid_bounds(rows: np.ndarray, real) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (n, 3) of the ellipsoids whose rows are ``rows`` (3n, 4), as rounded.
+
+    The ellipsoid the kernel sees is {A u + b} with A the exact inverse of the
+    rounded A⁻¹; its extent along axis i is |row i of A|.  The kernel solves
+    in ``real``, so the box is widened by a few of its ulps of the extent and
+    of |b| (its hit points may lie that far outside the exact surface).
+    """
+    m = rows.astype(np.float64).reshape(-1, 3, 4)
+    a = np.linalg.inv(m[:, :, :3])
+    half = np.linalg.norm(a, axis=2)
+    b = m[:, :, 3]
+    pad = 16 * np.finfo(real).eps * (half + np.abs(b))
+    return b - half - pad, b + half + pad
+
+
 def device_scene(packed: Packed, real, *, bvh: bool) -> DeviceScene:
     """Convert ``packed`` to ``real`` and, with ``bvh``, build the BVHs.
 
@@ -208,22 +298,30 @@ def device_scene(packed: Packed, real, *, bvh: bool) -> DeviceScene:
     """
     t = time.perf_counter()
     spheres = packed.spheres.astype(real)
+    ells = packed.ellipsoids.astype(real).reshape(-1, 3, 4)
     tris = packed.triangles.astype(real).reshape(-1, 3, 4)
-    s_ids, t_ids = packed.sphere_ids, packed.triangle_ids
-    s_mat, t_mat = packed.sphere_mat, packed.triangle_mat
+    corners = packed.triangle_normals.astype(real).reshape(-1, 3, 4)
+    s_ids, e_ids, t_ids = packed.sphere_ids, packed.ellipsoid_ids, packed.triangle_ids
+    s_mat, e_mat, t_mat = packed.sphere_mat, packed.ellipsoid_mat, packed.triangle_mat
     no_boxes, no_links = np.zeros((0, 4), dtype=real), np.zeros((0, 2), dtype=np.int32)
-    arrays = {"sphere_box": no_boxes, "sphere_link": no_links,
-              "triangle_box": no_boxes, "triangle_link": no_links}  # fmt: skip
+    arrays = {f"{kind}_{part}": empty for kind in ("sphere", "ellipsoid", "triangle")
+              for part, empty in (("box", no_boxes), ("link", no_links))}  # fmt: skip
     if bvh:
         c = spheres[:, :3].astype(np.float64)
         r = spheres[:, 3:4].astype(np.float64)
         order, boxes, link = _bvh_for(c - r, c + r, real)
         spheres, s_ids, s_mat = spheres[order], s_ids[order], s_mat[order]
         arrays["sphere_box"], arrays["sphere_link"] = boxes, link
+        order, boxes, link = _bvh_for(*ellipsoid_bounds(ells, real), real)
+        ells, e_ids, e_mat = ells[order], e_ids[order], e_mat[order]
+        arrays["ellipsoid_box"], arrays["ellipsoid_link"] = boxes, link
         v = tris[:, :, :3].astype(np.float64)
-        corners = np.stack([v[:, 0], v[:, 0] + v[:, 1], v[:, 0] + v[:, 2]], axis=1)
-        order, boxes, link = _bvh_for(corners.min(axis=1), corners.max(axis=1), real)
+        v[:, 1] += v[:, 0]
+        v[:, 2] += v[:, 0]
+        order, boxes, link = _bvh_for(v.min(axis=1), v.max(axis=1), real)
         tris, t_ids, t_mat = tris[order], t_ids[order], t_mat[order]
+        if len(corners):
+            corners = corners[order]
         arrays["triangle_box"], arrays["triangle_link"] = boxes, link
     arrays.update(
         spheres=spheres, sphere_mat=s_mat, planes=packed.planes.astype(real),
@@ -231,5 +329,7 @@ def device_scene(packed: Packed, real, *, bvh: bool) -> DeviceScene:
         materials=packed.materials.astype(real), lights=packed.lights.astype(real),
         camera=packed.camera.astype(real), n_spheres=len(s_mat), n_planes=len(packed.plane_mat),
         n_triangles=len(t_mat), n_lights=len(packed.lights) // 2,
+        ellipsoids=ells.reshape(-1, 4), ellipsoid_mat=e_mat, n_ellipsoids=len(e_mat),
+        triangle_normals=corners.reshape(-1, 4), n_normals=len(corners),
     )  # fmt: skip
-    return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t)
+    return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t, e_ids)

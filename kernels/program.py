@@ -44,6 +44,8 @@ class Features:
     spheres: bool = True
     planes: bool = True
     triangles: bool = True
+    ellipsoids: bool = True  # spheres under a transform
+    normals: bool = True  # vertex normals on some triangles
     shadows: bool | None = None
     max_depth: int | None = None
     spp_k: int | None = None
@@ -81,6 +83,8 @@ class Features:
             "HAS_SPHERES": self.spheres,
             "HAS_PLANES": self.planes,
             "HAS_TRIANGLES": self.triangles,
+            "HAS_ELLIPSOIDS": self.ellipsoids,
+            "HAS_NORMALS": self.normals and self.triangles,
             "SHADOWS": self.shadows,
             "MAX_DEPTH": self.max_depth,
             "SPP_K": self.spp_k,

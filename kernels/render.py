@@ -68,10 +68,13 @@ def _pad(n: int) -> int:
 def scene_features(scene: Scene, *, robust: bool = True) -> Features:
     """The kernel variant ``scene`` needs: what it lacks is compiled out."""
     kinds = {type(o) for o in scene.objects}
+    spheres = [o for o in scene.objects if isinstance(o, Sphere)]
     return Features(
-        spheres=Sphere in kinds,
+        spheres=any(o.transform is None for o in spheres),
         planes=Plane in kinds,
         triangles=bool(kinds & {Triangle, Mesh}),
+        ellipsoids=any(o.transform is not None for o in spheres),
+        normals=any(isinstance(o, Mesh) and o.arrays.normals is not None for o in scene.objects),
         shadows=scene.render.shadows and bool(scene.lights),
         max_depth=scene.render.max_depth,
         spp_k=scene.render.grid,
@@ -141,6 +144,7 @@ class Renderer:
             abi.KINDS["KIND_SPHERE"]: dev.sphere_ids,
             abi.KINDS["KIND_PLANE"]: dev.plane_ids,
             abi.KINDS["KIND_TRIANGLE"]: dev.triangle_ids,
+            abi.KINDS["KIND_ELLIPSOID"]: dev.ellipsoid_ids,
         }
         result = np.full(ids.shape, -1, dtype=np.int32)
         for k, flat in table.items():

@@ -8,7 +8,10 @@
  *   BRASS_ROBUST    1: stable sphere roots, camera-relative data, identity
  *                   exclusion and ulp offsets for secondary rays;
  *                   0: the textbook forms with a fixed epsilon (for comparison)
- *   HAS_SPHERES, HAS_PLANES, HAS_TRIANGLES   object kinds present in the scene
+ *   HAS_SPHERES, HAS_PLANES, HAS_TRIANGLES, HAS_ELLIPSOIDS
+ *                   object kinds present in the scene (an ellipsoid: a
+ *                   sphere under a transform)
+ *   HAS_NORMALS     1: some triangles carry vertex normals (smooth shading)
  *   SHADOWS         1: cast shadow rays
  *   MAX_DEPTH       mirror bounces after the primary hit (0 ... 16)
  *   SPP_K           k, the side of the k x k sample grid (1 ... 16)

@@ -7,6 +7,11 @@
  *   planes     real4 (point.xyz, 0), real4 (unit normal, 0)
  *   triangles  real4 (v0, n.x), real4 (e1 = v1 - v0, n.y), real4 (e2 = v2 - v0, n.z),
  *              in BVH leaf order, n the unit geometric normal cross(e1, e2)
+ *   ellipsoids real4 (row i of A^-1, b_i) for i = 0, 1, 2: the ellipsoid
+ *              {A u + b : |u| = 1}, in BVH leaf order
+ *   triangle_normals  (HAS_NORMALS) real4 (unit normal at v0, v1, v2; w 1) per
+ *              triangle in the triangles' order, w 0 for a flat face; none
+ *              at all (n_normals 0) when no triangle has them
  *   *_box      real4 lo, real4 hi per BVH node (rounded outwards)
  *   *_link     int2 per node, root first: leaf (first primitive, count > 0);
  *              interior (left child, -right child)
@@ -37,7 +42,11 @@ typedef struct {
     intv kind;
     intv index;
     intv mat;             // material of the primitive hit
-    realv gx, gy, gz, gw;  // sphere: centre, radius; plane, triangle: unit normal n, n.(a point)
+    realv gx, gy, gz, gw;  // sphere: centre, radius; plane, triangle: unit normal n, n.(a point);
+                           // ellipsoid: outward normal (not unit), 0
+#if HAS_NORMALS
+    realv bu, bv;          // a triangle's barycentric (u, v) at the hit
+#endif
 } HitV;
 
 /* No hit yet, for lanes with t_max > 0; the others are inactive. */
@@ -45,6 +54,9 @@ inline HitV no_hit(realv t_max) {
     HitV hit = {t_max, (intv)(KIND_NONE), (intv)(-1)};
     hit.mat = (intv)(0);
     hit.gx = hit.gy = hit.gz = hit.gw = SPLAT(0);
+#if HAS_NORMALS
+    hit.bu = hit.bv = SPLAT(0);
+#endif
     return hit;
 }
 
@@ -70,6 +82,42 @@ typedef struct {
     intv far_only;
 } SkipV;
 
+/* The stable roots t0, t1 of |f + t d| = r (Ray Tracing Gems, ch. 7), for
+ * the lanes where *valid (false where the ray misses); a = d.d, inv_a = 1 / a.
+ * Returns 0 when no lane hits. */
+inline int stable_roots(v3 f, v3 d, realv a, realv inv_a, real r, rmask *valid, realv *t0,
+                        realv *t1) {
+    // Compute the discriminant as r^2 - |f - (f.d / d.d) d|^2
+    realv b = -v3_dot(f, d);
+    v3 l = v3_mad(d, b * inv_a, f);
+    realv disc = r * r - v3_dot(l, l);
+    *valid = disc >= SPLAT(0);
+    if (!ANY(*valid)) return 0;
+    realv c = v3_dot(f, f) - r * r;
+    // Take the root without cancellation first; sgn(0) must not be OpenCL's sign(0) = 0
+    // (copysign never yields 0: a ray from the centre gets the roots -r, r)
+    realv q = b + copysign(sqrt(a * fmax(disc, SPLAT(0))), b);
+    *t0 = c / q;
+    *t1 = q * inv_a;
+    return 1;
+}
+
+/* The root a lane takes of a closed surface (sphere, ellipsoid) of `kind`
+ * and index i, excluding the surface the ray leaves: from its inside only
+ * the far root, from its outside nothing.  Returns the t, or -1. */
+inline realv closed_root(realv t0, realv t1, rmask valid, int kind, int i, SkipV skip) {
+    rmask only_far = (rmask)(0);
+#if BRASS_ROBUST
+    intv self = (skip.kind == kind) & (skip.index == i);
+    only_far = RMASK(self & (skip.far_only != 0));
+    valid &= NOT(RMASK(self & (skip.far_only == 0)));
+#endif
+    realv tn = fmin(t0, t1);
+    realv tf = fmax(t0, t1);
+    realv t = SEL(tn, tf, only_far | (tn <= SPLAT(T_MIN)));
+    return SEL(SPLAT(-1), t, valid);
+}
+
 /* Intersect the rays with one sphere and keep the nearer hits; a = d.d and
  * inv_a = 1 / a are the caller's, shared by every sphere. */
 inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int i, int mat,
@@ -77,22 +125,12 @@ inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int
     v3 f = v3_subs(o, s.xyz);
     real r = s.w;
 #if BRASS_ROBUST
-    // Compute the discriminant as r^2 - |f - (f.d / d.d) d|^2 (Ray Tracing Gems, ch. 7)
-    realv b = -v3_dot(f, d);
-    v3 l = v3_mad(d, b * inv_a, f);
-    realv disc = r * r - v3_dot(l, l);
-    rmask valid = disc >= SPLAT(0);
-    if (!ANY(valid)) return;
-    realv c = v3_dot(f, f) - r * r;
-    // Take the root without cancellation first; sgn(0) must not be OpenCL's sign(0) = 0
-    // (copysign never yields 0: a ray from the centre gets the roots -r, r)
-    realv q = b + copysign(sqrt(a * fmax(disc, SPLAT(0))), b);
-    realv t0 = c / q;
-    realv t1 = q * inv_a;
-    // A lane leaving this sphere's inside may hit only the far root; its outside, nothing
-    intv self = (skip.kind == KIND_SPHERE) & (skip.index == i);
-    rmask only_far = RMASK(self & (skip.far_only != 0));
-    valid &= NOT(RMASK(self & (skip.far_only == 0)));
+    rmask valid;
+    realv t0, t1;
+    if (!stable_roots(f, d, a, inv_a, r, &valid, &t0, &t1)) return;
+    realv t = closed_root(t0, t1, valid, KIND_SPHERE, i, skip);
+    rmask ok = (t > SPLAT(T_MIN)) & (t < hit->t);
+    keep(hit, ok, t, KIND_SPHERE, i, mat, s);
 #else
     // Solve the textbook quadratic b^2 - 4ac, assuming |d| = 1
     realv b = R(2) * v3_dot(f, d);
@@ -103,14 +141,43 @@ inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int
     realv sq = sqrt(fmax(disc, SPLAT(0)));
     realv t0 = (-b - sq) * R(0.5);
     realv t1 = (-b + sq) * R(0.5);
-    rmask only_far = (rmask)(0);
-#endif
     realv tn = fmin(t0, t1);
     realv tf = fmax(t0, t1);
-    realv t = SEL(tn, tf, only_far | (tn <= SPLAT(T_MIN)));
+    realv t = SEL(tn, tf, tn <= SPLAT(T_MIN));
     rmask ok = valid & (t > SPLAT(T_MIN)) & (t < hit->t);
     keep(hit, ok, t, KIND_SPHERE, i, mat, s);
+#endif
 }
+
+#if HAS_ELLIPSOIDS
+/* Intersect the rays with one ellipsoid {A u + b : |u| = 1}, rows r* = (row
+ * of A^-1, b_i): the ray mapped to u-space, o' = A^-1 (o - b), d' = A^-1 d,
+ * meets the unit sphere at the same t.  The hit keeps the outward normal
+ * (A^-1)^T u (not unit; surface_at normalises it). */
+inline void hit_ellipsoid(HitV *hit, v3 o, v3 d, real4 r0, real4 r1, real4 r2, int i, int mat,
+                          SkipV skip) {
+    v3 f = v3_make(o.x - r0.w, o.y - r1.w, o.z - r2.w);
+    v3 fo = v3_make(v3_dots(f, r0.xyz), v3_dots(f, r1.xyz), v3_dots(f, r2.xyz));
+    v3 dd = v3_make(v3_dots(d, r0.xyz), v3_dots(d, r1.xyz), v3_dots(d, r2.xyz));
+    realv a = v3_dot(dd, dd);
+    rmask valid;
+    realv t0, t1;
+    if (!stable_roots(fo, dd, a, SPLAT(1) / a, R(1), &valid, &t0, &t1)) return;
+    realv t = closed_root(t0, t1, valid, KIND_ELLIPSOID, i, skip);
+    rmask ok = (t > SPLAT(T_MIN)) & (t < hit->t);
+    if (!ANY(ok)) return;
+    v3 u = v3_mad(dd, t, fo);
+    intv iok = IMASK(ok);
+    hit->t = SEL(hit->t, t, ok);
+    hit->kind = SEL(hit->kind, (intv)(KIND_ELLIPSOID), iok);
+    hit->index = SEL(hit->index, (intv)(i), iok);
+    hit->mat = SEL(hit->mat, (intv)(mat), iok);
+    hit->gx = SEL(hit->gx, u.x * r0.x + u.y * r1.x + u.z * r2.x, ok);
+    hit->gy = SEL(hit->gy, u.x * r0.y + u.y * r1.y + u.z * r2.y, ok);
+    hit->gz = SEL(hit->gz, u.x * r0.z + u.y * r1.z + u.z * r2.z, ok);
+    hit->gw = SEL(hit->gw, SPLAT(0), ok);
+}
+#endif
 
 /* Intersect the rays with one two-sided plane through p with unit normal n. */
 inline void hit_plane(HitV *hit, v3 o, v3 d, real3 p, real3 n, int i, int mat, SkipV skip) {
@@ -143,6 +210,10 @@ inline void hit_triangle(HitV *hit, v3 o, v3 d, real4 v0w, real4 e1w, real4 e2w,
 #endif
     real3 n = (real3)(v0w.w, e1w.w, e2w.w);
     keep(hit, ok, t, KIND_TRIANGLE, i, mat, (real4)(n, dot(n, v0)));
+#if HAS_NORMALS
+    hit->bu = SEL(hit->bu, u, ok);
+    hit->bv = SEL(hit->bv, v, ok);
+#endif
 }
 
 /* Move each lane's coordinate p off its surface along n (a component of the
@@ -191,11 +262,16 @@ inline v3 slab_inverse(v3 d) {
                    SPLAT(1) / SEL(d.z, copysign(tiny, d.z), fabs(d.z) < tiny));
 }
 
-/* Intersect with primitive k of `kind` (a sphere or a triangle). */
+/* Intersect with primitive k of `kind` (a sphere, an ellipsoid or a triangle). */
 inline void hit_primitive(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, realv a,
                           realv inv_a, int k, SkipV skip) {
     if (kind == KIND_SPHERE)
         hit_sphere(hit, o, d, a, inv_a, g->spheres[k], k, g->sphere_mat[k], skip);
+#if HAS_ELLIPSOIDS
+    else if (kind == KIND_ELLIPSOID)
+        hit_ellipsoid(hit, o, d, g->ellipsoids[3 * k], g->ellipsoids[3 * k + 1],
+                      g->ellipsoids[3 * k + 2], k, g->ellipsoid_mat[k], skip);
+#endif
     else
         hit_triangle(hit, o, d, g->triangles[3 * k], g->triangles[3 * k + 1],
                      g->triangles[3 * k + 2], k, g->triangle_mat[k], skip);
@@ -208,6 +284,12 @@ inline void traverse(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, v3 inv,
                      realv inv_a, SkipV skip, int any_hit, rmask *occluded) {
     global const real4 *box = kind == KIND_SPHERE ? g->sphere_box : g->triangle_box;
     global const int2 *link = kind == KIND_SPHERE ? g->sphere_link : g->triangle_link;
+#if HAS_ELLIPSOIDS
+    if (kind == KIND_ELLIPSOID) {
+        box = g->ellipsoid_box;
+        link = g->ellipsoid_link;
+    }
+#endif
     int stack[BVH_STACK];
     int sp = 0, node = 0;
     for (;;) {
@@ -264,7 +346,19 @@ inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int 
     }
     if (any_hit && !ANY(hit->t > SPLAT(0))) return;
 #else
-    realv a = SPLAT(0), inv_a = SPLAT(0);  // unused by triangles
+    realv a = SPLAT(0), inv_a = SPLAT(0);  // unused by triangles and ellipsoids
+#endif
+#if HAS_ELLIPSOIDS
+    if (BRUTE_FORCE || g->n_ellipsoids <= BVH_LEAF) {
+        for (int k = 0; k < g->n_ellipsoids; ++k)
+            hit_primitive(g, KIND_ELLIPSOID, hit, o, d, a, inv_a, k, skip);
+        if (any_hit) retire(hit, occluded);
+    } else {
+        if (!have_inv) inv = slab_inverse(d);
+        have_inv = 1;
+        traverse(g, KIND_ELLIPSOID, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
+    }
+    if (any_hit && !ANY(hit->t > SPLAT(0))) return;
 #endif
 #if HAS_TRIANGLES
     if (BRUTE_FORCE) {

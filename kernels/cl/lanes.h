@@ -30,6 +30,7 @@ typedef int intv;
 #define NOT(m) (!(m))
 #define FIRST(v) (v)
 #define VSTORE(v, p) (*(p) = (v))
+#define VLOAD(p) (*(p))
 #define LANE_X ((realv)(0))
 #define LANE_Y ((realv)(0))
 #else
@@ -46,6 +47,7 @@ typedef long8 rmask;
 typedef int8 intv;
 #define VN(f) f##8
 #define VSTORE(v, p) vstore8(v, 0, p)
+#define VLOAD(p) vload8(0, p)
 #define LANE_X ((realv)(0, 1, 2, 3, 0, 1, 2, 3))
 #define LANE_Y ((realv)(0, 0, 0, 0, 1, 1, 1, 1))
 #else
@@ -57,6 +59,7 @@ typedef int16 rmask;
 typedef int16 intv;
 #define VN(f) f##16
 #define VSTORE(v, p) vstore16(v, 0, p)
+#define VLOAD(p) vload16(0, p)
 #define LANE_X ((realv)(0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3))
 #define LANE_Y ((realv)(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3))
 #endif

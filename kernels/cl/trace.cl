@@ -110,28 +110,83 @@ typedef struct {
     v3 p;              // the point (snapped onto a plane's or triangle's plane)
     v3 ng;             // the outward geometric normal, unit length
     v3 n;              // the shading normal, facing the incoming ray (n.d <= 0)
-    rmask is_sphere;
+    rmask is_closed;   // a sphere or an ellipsoid: a ray may leave it inwards
 } Surface;
 
-/* The surface each lane's ray o + t d hit (hit->kind != KIND_NONE where used). */
-inline Surface surface_at(const HitV *hit, v3 o, v3 d) {
+#if HAS_NORMALS
+/* The interpolated vertex normal b0 n_a + b1 n_b + b2 n_c (not unit) of each
+ * lane's triangle hit, and in *smooth the lanes that have one (a triangle
+ * with vertex normals); the corner normals are gathered lane by lane. */
+inline v3 corner_mix(const Geometry *g, const HitV *hit, rmask live, rmask *smooth) {
+    int kinds[LANES], idx[LANES], on[LANES];
+    real u[LANES], v[LANES], mx[LANES], my[LANES], mz[LANES];
+    VSTORE(SEL((intv)(KIND_NONE), hit->kind, IMASK(live)), kinds);
+    VSTORE(hit->index, idx);
+    VSTORE(hit->bu, u);
+    VSTORE(hit->bv, v);
+    for (int k = 0; k < LANES; ++k) {
+        real4 na = (real4)(R(0)), nb = na, nc = na;
+        if (kinds[k] == KIND_TRIANGLE) {
+            na = g->triangle_normals[3 * idx[k]];
+            nb = g->triangle_normals[3 * idx[k] + 1];
+            nc = g->triangle_normals[3 * idx[k] + 2];
+        }
+        real w = R(1) - u[k] - v[k];
+        on[k] = na.w != R(0) ? -1 : 0;  // a vector mask's true, which RMASK widens
+        mx[k] = w * na.x + u[k] * nb.x + v[k] * nc.x;
+        my[k] = w * na.y + u[k] * nb.y + v[k] * nc.y;
+        mz[k] = w * na.z + u[k] * nb.z + v[k] * nc.z;
+    }
+#if LANES == 1
+    *smooth = on[0] != 0;
+#else
+    *smooth = RMASK(VLOAD(on));
+#endif
+    return v3_make(VLOAD(mx), VLOAD(my), VLOAD(mz));
+}
+#endif
+
+/* The surface each lane's ray o + t d hit (hit->kind != KIND_NONE where live). */
+inline Surface surface_at(const Geometry *g, const HitV *hit, v3 o, v3 d, rmask live) {
     Surface sf;
     v3 p = v3_mad(d, hit->t, o);
     rmask is_sphere = RMASK(hit->kind == KIND_SPHERE);
+    rmask is_closed = is_sphere;
     v3 c = v3_make(hit->gx, hit->gy, hit->gz);
     realv inv_r = SPLAT(1) / SEL(SPLAT(1), hit->gw, is_sphere);
     v3 ng = v3_select(c, v3_scale(v3_sub(p, c), inv_r), is_sphere);
+#if HAS_ELLIPSOIDS
+    // An ellipsoid's hit carries its outward normal (A^-1)^T u, not unit
+    rmask is_ellipsoid = RMASK(hit->kind == KIND_ELLIPSOID);
+    is_closed |= is_ellipsoid;
+    if (ANY(is_ellipsoid & live)) ng = v3_select(ng, v3_normalize(c), is_ellipsoid);
+#endif
 #if BRASS_ROBUST
     // Snap a plane's or triangle's hit onto its plane: o + t d carries t's rounding,
     // 1/sin(angle) ulps on a sliver triangle, more than the ulp offset covers
     // (a sliver's coplanar neighbour then shadows it)
-    p = v3_sub(p, v3_scale(c, SEL(v3_dot(c, p) - hit->gw, SPLAT(0), is_sphere)));
+    p = v3_sub(p, v3_scale(c, SEL(v3_dot(c, p) - hit->gw, SPLAT(0), is_closed)));
 #endif
     rmask back = v3_dot(ng, d) > SPLAT(0);
     sf.p = p;
     sf.ng = ng;
     sf.n = v3_select(ng, v3_neg(ng), back);
-    sf.is_sphere = is_sphere;
+    sf.is_closed = is_closed;
+#if HAS_NORMALS
+    // Vertex normals (scene.md, Revision 2): Ns = normalize(b0 n_a + b1 n_b + b2 n_c),
+    // turned to the facing Ng's side; a zero mix keeps Ng.  Only shading and the
+    // mirror direction use it: offsets and self-exclusion stay geometric.
+    rmask tri = live & RMASK(hit->kind == KIND_TRIANGLE);
+    if (g->n_normals > 0 && ANY(tri)) {
+        rmask smooth;
+        v3 m = corner_mix(g, hit, tri, &smooth);
+        realv len2 = v3_dot(m, m);
+        smooth &= tri & (len2 > SPLAT(0));
+        v3 ns = v3_scale(m, SPLAT(1) / sqrt(SEL(SPLAT(1), len2, smooth)));
+        ns = v3_select(ns, v3_neg(ns), v3_dot(ns, sf.n) < SPLAT(0));
+        sf.n = v3_select(sf.n, ns, smooth);
+    }
+#endif
     return sf;
 }
 
@@ -159,7 +214,7 @@ inline v3 shade(const Geometry *g, global const real4 *lights, int n_lights, rea
             // Stop short of the light by pbrt's ShadowEpsilon, or go on forever
             realv t_max = is_point ? (R(1) - R(SHADOW_EPSILON)) * dist : SPLAT(T_FAR);
             rmask inward = v3_dot(l, ng) < SPLAT(0);
-            SkipV self = {hit->kind, hit->index, IMASK(sf->is_sphere & inward)};
+            SkipV self = {hit->kind, hit->index, IMASK(sf->is_closed & inward)};
             v3 origin = offset_ray(p, v3_select(ng, v3_neg(ng), inward));
             HitV sh = no_hit(SEL(SPLAT(-1), t_max, lit));
             rmask blocked = (rmask)(0);
@@ -201,7 +256,7 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
 
         int distinct;
         MaterialV s = fetch_materials(materials, hit.mat, active, &distinct);
-        Surface sf = surface_at(&hit, o, d);
+        Surface sf = surface_at(g, &hit, o, d, active);
         v3 lit = shade(g, lights, n_lights, ambient, &hit, &sf, d, &s, active, distinct == 1,
                        shadows);
         colour.x += SEL(SPLAT(0), weight.x * lit.x, active);
@@ -216,7 +271,7 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
         rmask inward = v3_dot(d, sf.ng) < SPLAT(0);
         skip.kind = hit.kind;
         skip.index = hit.index;
-        skip.far_only = IMASK(sf.is_sphere & inward);
+        skip.far_only = IMASK(sf.is_closed & inward);
         o = offset_ray(sf.p, v3_select(sf.ng, v3_neg(sf.ng), inward));
     }
     return colour;
