@@ -20,6 +20,7 @@ import numpy as np
 
 from kernels.bvh import build_bvh, outward
 from kernels.scene import DirectionalLight, Mesh, Plane, Scene, Sphere, Triangle
+from kernels.scene_arrays import apply_transform, normal_transform
 
 __all__ = ["DeviceScene", "Packed", "device_scene", "pack_scene"]
 
@@ -73,6 +74,29 @@ class _Materials:
 
 
 @dataclass
+class _Faces:
+    """One mesh's (or triangle's) faces, component-major for contiguous gathers."""
+
+    world: np.ndarray  # float64 (3, V): the vertices after the transform
+    index: np.ndarray  # int64 (3, k): corner j of each kept face, in face order
+    normals: np.ndarray | None  # float64 (3, V): unit vertex normals after (M⁻¹)ᵀ, or None
+
+    @classmethod
+    def of(cls, obj: Mesh | Triangle) -> _Faces:
+        if isinstance(obj, Triangle):
+            return cls(obj.world_vertices().T.copy(), np.arange(3)[:, None], None)
+        arr = obj.arrays
+        world = apply_transform(obj.transform, arr.vertices)
+        index = np.ascontiguousarray(arr.faces[arr.kept].T)
+        normals = None
+        if arr.normals is not None:
+            # As Mesh.normal_array(): transformed, then made unit per vertex
+            n = normal_transform(obj.transform, arr.normals)
+            normals = np.ascontiguousarray((n / np.linalg.norm(n, axis=1, keepdims=True)).T)
+        return cls(np.ascontiguousarray(world.T), index, normals)
+
+
+@dataclass
 class _Primitives:
     """Per kind, the rows (spheres, planes) or arrays (triangles) of each object in one pass."""
 
@@ -85,8 +109,7 @@ class _Primitives:
     planes: list = field(default_factory=list)
     plane_mat: list = field(default_factory=list)
     plane_ids: list = field(default_factory=list)
-    tris: list = field(default_factory=list)  # (k, 3, 3) float64 per object
-    normals: list = field(default_factory=list)  # (k, 3, 3) or None per object
+    tris: list = field(default_factory=list)  # a _Faces per mesh or triangle
     tri_mat: list = field(default_factory=list)  # (material, count) per object
     tri_ids: list = field(default_factory=list)  # (first flat id, count) per object
 
@@ -110,15 +133,12 @@ def _collect(scene: Scene, materials: _Materials) -> _Primitives:
             out.plane_ids.append(flat)
         else:
             assert isinstance(obj, (Mesh, Triangle))
-            if isinstance(obj, Mesh):
-                faces, normals = obj.triangle_array(), obj.normal_array()
-            else:
-                faces, normals = obj.world_vertices()[None], None
+            faces = _Faces.of(obj)
+            count = faces.index.shape[1]
             out.tris.append(faces)
-            out.normals.append(normals)
-            out.tri_mat.append((index, len(faces)))
-            out.tri_ids.append((flat, len(faces)))
-            flat += len(faces)
+            out.tri_mat.append((index, count))
+            out.tri_ids.append((flat, count))
+            flat += count
             continue
         flat += 1
     return out
@@ -128,24 +148,38 @@ def _triangle_rows(prims: _Primitives, shift: np.ndarray) -> tuple[np.ndarray, n
     """(triangles (3n, 4), corner normals (3n, 4) or (0, 4)) in the kernel's layout."""
     if not prims.tris:
         return np.zeros((0, 4)), np.zeros((0, 4))
-    v = np.concatenate(prims.tris)  # (n, 3 vertices, 3), world space, float64
-    tri = np.empty((len(v), 3, 4))
-    tri[:, 0, :3] = v[:, 0] - shift
-    np.subtract(v[:, 1], v[:, 0], out=tri[:, 1, :3])
-    np.subtract(v[:, 2], v[:, 0], out=tri[:, 2, :3])
-    n = np.cross(tri[:, 1, :3], tri[:, 2, :3])
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    tri[:, :, 3] = n  # v0.w, e1.w, e2.w = n.x, n.y, n.z
-    if all(c is None for c in prims.normals):
-        return tri.reshape(-1, 4), np.zeros((0, 4))
-    corners = np.zeros((len(v), 3, 4))
+    # Component-major [column][row v0, e1, e2][triangle] arrays: every gather
+    # and product runs on contiguous rows (the (n, 3) columns of row-major
+    # arrays are strided and several times slower); one transposing copy at
+    # the end makes the kernel's layout.
+    total = sum(f.index.shape[1] for f in prims.tris)
+    smooth = any(f.normals is not None for f in prims.tris)
+    cols = np.empty((4, 3, total))
+    corners = np.zeros((4, 3, total if smooth else 0))
     start = 0
-    for faces, normals in zip(prims.tris, prims.normals, strict=True):
-        if normals is not None:
-            corners[start : start + len(faces), :, :3] = normals
-            corners[start : start + len(faces), :, 3] = 1.0
-        start += len(faces)
-    return tri.reshape(-1, 4), corners.reshape(-1, 4)
+    for f in prims.tris:  # per object, not per face
+        end = start + f.index.shape[1]
+        for j in range(3):
+            # mode="clip" skips numpy's buffering; the indices are already checked
+            np.take(f.world, f.index[j], axis=1, out=cols[:3, j, start:end], mode="clip")
+            if f.normals is not None:
+                np.take(f.normals, f.index[j], axis=1, out=corners[:3, j, start:end], mode="clip")
+                corners[3, j, start:end] = 1.0
+        start = end
+    v0, e1, e2 = cols[:3, 0], cols[:3, 1], cols[:3, 2]
+    e1 -= v0
+    e2 -= v0
+    v0 -= shift[:, None]
+    n = cols[3]  # the unit normal cross(e1, e2), in the w column of the three rows
+    np.subtract(e1[1] * e2[2], e1[2] * e2[1], out=n[0])
+    np.subtract(e1[2] * e2[0], e1[0] * e2[2], out=n[1])
+    np.subtract(e1[0] * e2[1], e1[1] * e2[0], out=n[2])
+    n /= np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+
+    def rows(a):  # [column][row][triangle] -> (3 triangles, 4)
+        return np.ascontiguousarray(a.transpose(2, 1, 0)).reshape(-1, 4)
+
+    return rows(cols), rows(corners)
 
 
 def _ellipsoid_rows(prims: _Primitives, shift: np.ndarray) -> np.ndarray:
