@@ -589,6 +589,13 @@ CASES: dict[str, HardCase] = {
 }
 
 
+# The Revision 2 cases (smooth normals, transforms, ellipsoids, instances) live
+# beside this module; they use its building blocks, defined above.
+from benchmarks.hard_cases_rev2 import REV2_CASES  # noqa: E402
+
+CASES.update((c.name, c) for c in REV2_CASES)
+
+
 def case_scene(
     case: HardCase | str, width: int, height: int, precision: str = "fp32", *, judge=False
 ) -> Scene:
@@ -613,15 +620,21 @@ def case_scene(
 def _surface_keys(scene: Scene, prims: _Primitives) -> np.ndarray:
     """A label per primitive: the faces of one mesh that lie in one plane share one.
 
+    A mesh with vertex normals is one surface: its shading is continuous across edges.
+
     So the edges inside a flat run of mesh faces (a wall split into slivers)
     are not taken for silhouettes, and a crack between two slivers counts.
     """
     keys: list[tuple] = []
     for i, obj in enumerate(scene.objects):
         count = len(obj.triangle_array()) if obj.type == "mesh" else 1
+        # A mesh with vertex normals shades continuously across its edges: one surface
+        smooth = obj.type == "mesh" and obj.arrays.normals is not None
         for _ in range(count):
             kind, geom, _ = prims.items[len(keys)]
-            if obj.type == "mesh":
+            if smooth:
+                keys.append((i,))
+            elif obj.type == "mesh":
                 n = geom[3] / np.linalg.norm(geom[3])
                 n = n if (n[np.argmax(np.abs(n))] > 0) else -n  # one side for both facings
                 offset = float(np.dot(n, geom[0]))
