@@ -35,7 +35,10 @@ __all__ = [
 ]
 
 # Kinds of primitive in a hit record; primary_hits writes kind << HIT_KIND_SHIFT | index
-KINDS = {"KIND_NONE": 0, "KIND_SPHERE": 1, "KIND_PLANE": 2, "KIND_TRIANGLE": 3, "KIND_ELLIPSOID": 4}
+# (a hit on an instance is a KIND_TRIANGLE with its instance beside it; KIND_SHAPE
+# names the shared shapes' triangles to the traversal and is never in a hit)
+KINDS = {"KIND_NONE": 0, "KIND_SPHERE": 1, "KIND_PLANE": 2, "KIND_TRIANGLE": 3,
+         "KIND_ELLIPSOID": 4, "KIND_SHAPE": 5}  # fmt: skip
 HIT_KIND_SHIFT = 28
 
 # Shadow rays end at (1 - SHADOW_EPSILON) * distance (pbrt's ShadowEpsilon)
@@ -79,6 +82,7 @@ _CTYPES = {
     "real4": ("global const real4 *", None),  # None: the kernel's precision
     "int": ("global const int *", np.int32),
     "int2": ("global const int2 *", np.int32),
+    "int4": ("global const int4 *", np.int32),
     "count": ("int", np.int32),
     "image": ("global float *", None),  # an output buffer the caller makes
     "ids": ("global int *", None),
@@ -102,19 +106,23 @@ def _params(spec: str) -> tuple[Param, ...]:
 # Geometry: per kind its primitives, their materials and count; spheres,
 # ellipsoids and triangles also their BVH (boxes, links), unused by the
 # brute-force build; then the triangles' corner normals (n_normals rows of 3,
-# 0 when the scene has none)
+# 0 when the scene has none); then the shared shapes (object space, their
+# BVHs side by side) and their instances (kernels/instancing.py)
 GEOMETRY = _params(
     "spheres:real4 sphere_mat:int n_spheres:count sphere_box:real4 sphere_link:int2 "
     "planes:real4 plane_mat:int n_planes:count "
     "triangles:real4 triangle_mat:int n_triangles:count triangle_box:real4 triangle_link:int2 "
     "ellipsoids:real4 ellipsoid_mat:int n_ellipsoids:count ellipsoid_box:real4 "
-    "ellipsoid_link:int2 triangle_normals:real4 n_normals:count"
+    "ellipsoid_link:int2 triangle_normals:real4 n_normals:count "
+    "shape_triangles:real4 shape_normals:real4 n_shape_normals:count shape_box:real4 "
+    "shape_link:int2 instances:real4 instance_info:int4 n_instances:count instance_box:real4 "
+    "instance_link:int2"
 )
 RENDER = GEOMETRY + _params(
     "materials:real4 lights:real4 n_lights:count camera:real4 width:count height:count "
     "max_depth:count spp_k:count shadows:count image:image"
 )
-PRIMARY_HITS = GEOMETRY + _params("camera:real4 width:count height:count ids:ids")
+PRIMARY_HITS = GEOMETRY + _params("camera:real4 width:count height:count ids:ids inst_ids:ids")
 
 
 def params_header() -> str:

@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kernels.bvh import build_bvh, outward
+from kernels.faces import Faces, triangle_rows
+from kernels.instancing import Instances, device_instances, instanced_keys, pack_instances
 from kernels.scene import DirectionalLight, Mesh, Plane, Scene, Sphere, Triangle
-from kernels.scene_arrays import apply_transform, normal_transform
 
 __all__ = ["DeviceScene", "Packed", "device_scene", "pack_scene"]
 
@@ -48,6 +49,8 @@ class Packed:
     # (3n, 4) unit corner normals per triangle (w 1), or w 0 for a flat face;
     # empty when no triangle of the scene has vertex normals
     triangle_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    # meshes that share a shape (kernels/instancing.py)
+    instances: Instances = field(default_factory=Instances.empty)
 
 
 def _unit(v) -> np.ndarray:
@@ -74,29 +77,6 @@ class _Materials:
 
 
 @dataclass
-class _Faces:
-    """One mesh's (or triangle's) faces, component-major for contiguous gathers."""
-
-    world: np.ndarray  # float64 (3, V): the vertices after the transform
-    index: np.ndarray  # int64 (3, k): corner j of each kept face, in face order
-    normals: np.ndarray | None  # float64 (3, V): unit vertex normals after (M⁻¹)ᵀ, or None
-
-    @classmethod
-    def of(cls, obj: Mesh | Triangle) -> _Faces:
-        if isinstance(obj, Triangle):
-            return cls(obj.world_vertices().T.copy(), np.arange(3)[:, None], None)
-        arr = obj.arrays
-        world = apply_transform(obj.transform, arr.vertices)
-        index = np.ascontiguousarray(arr.faces[arr.kept].T)
-        normals = None
-        if arr.normals is not None:
-            # As Mesh.normal_array(): transformed, then made unit per vertex
-            n = normal_transform(obj.transform, arr.normals)
-            normals = np.ascontiguousarray((n / np.linalg.norm(n, axis=1, keepdims=True)).T)
-        return cls(np.ascontiguousarray(world.T), index, normals)
-
-
-@dataclass
 class _Primitives:
     """Per kind, the rows (spheres, planes) or arrays (triangles) of each object in one pass."""
 
@@ -109,16 +89,22 @@ class _Primitives:
     planes: list = field(default_factory=list)
     plane_mat: list = field(default_factory=list)
     plane_ids: list = field(default_factory=list)
-    tris: list = field(default_factory=list)  # a _Faces per mesh or triangle
+    tris: list = field(default_factory=list)  # a Faces per mesh or triangle
     tri_mat: list = field(default_factory=list)  # (material, count) per object
     tri_ids: list = field(default_factory=list)  # (first flat id, count) per object
+    instanced: list = field(default_factory=list)  # (mesh, material, first flat id)
 
 
 def _collect(scene: Scene, materials: _Materials) -> _Primitives:
     out = _Primitives()
+    shared = instanced_keys(scene)
     flat = 0  # the primitive's number in document order, meshes expanded
     for obj in scene.objects:
         index = materials.index(obj.material)
+        if isinstance(obj, Mesh) and obj.shape_key in shared:
+            out.instanced.append((obj, index, flat))
+            flat += len(obj.arrays.kept)
+            continue
         if isinstance(obj, Sphere) and obj.transform is None:
             out.spheres.append((*obj.center, obj.radius))
             out.sphere_mat.append(index)
@@ -133,7 +119,7 @@ def _collect(scene: Scene, materials: _Materials) -> _Primitives:
             out.plane_ids.append(flat)
         else:
             assert isinstance(obj, (Mesh, Triangle))
-            faces = _Faces.of(obj)
+            faces = Faces.of(obj)
             count = faces.index.shape[1]
             out.tris.append(faces)
             out.tri_mat.append((index, count))
@@ -142,44 +128,6 @@ def _collect(scene: Scene, materials: _Materials) -> _Primitives:
             continue
         flat += 1
     return out
-
-
-def _triangle_rows(prims: _Primitives, shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(triangles (3n, 4), corner normals (3n, 4) or (0, 4)) in the kernel's layout."""
-    if not prims.tris:
-        return np.zeros((0, 4)), np.zeros((0, 4))
-    # Component-major [column][row v0, e1, e2][triangle] arrays: every gather
-    # and product runs on contiguous rows (the (n, 3) columns of row-major
-    # arrays are strided and several times slower); one transposing copy at
-    # the end makes the kernel's layout.
-    total = sum(f.index.shape[1] for f in prims.tris)
-    smooth = any(f.normals is not None for f in prims.tris)
-    cols = np.empty((4, 3, total))
-    corners = np.zeros((4, 3, total if smooth else 0))
-    start = 0
-    for f in prims.tris:  # per object, not per face
-        end = start + f.index.shape[1]
-        for j in range(3):
-            # mode="clip" skips numpy's buffering; the indices are already checked
-            np.take(f.world, f.index[j], axis=1, out=cols[:3, j, start:end], mode="clip")
-            if f.normals is not None:
-                np.take(f.normals, f.index[j], axis=1, out=corners[:3, j, start:end], mode="clip")
-                corners[3, j, start:end] = 1.0
-        start = end
-    v0, e1, e2 = cols[:3, 0], cols[:3, 1], cols[:3, 2]
-    e1 -= v0
-    e2 -= v0
-    v0 -= shift[:, None]
-    n = cols[3]  # the unit normal cross(e1, e2), in the w column of the three rows
-    np.subtract(e1[1] * e2[2], e1[2] * e2[1], out=n[0])
-    np.subtract(e1[2] * e2[0], e1[0] * e2[2], out=n[1])
-    np.subtract(e1[0] * e2[1], e1[1] * e2[0], out=n[2])
-    n /= np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-
-    def rows(a):  # [column][row][triangle] -> (3 triangles, 4)
-        return np.ascontiguousarray(a.transpose(2, 1, 0)).reshape(-1, 4)
-
-    return rows(cols), rows(corners)
 
 
 def _ellipsoid_rows(prims: _Primitives, shift: np.ndarray) -> np.ndarray:
@@ -262,7 +210,7 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
     shift = eye if camera_relative else np.zeros(3)
     materials = _Materials(scene)
     prims = _collect(scene, materials)
-    tri, corners = _triangle_rows(prims, shift)
+    tri, corners = triangle_rows(prims.tris, shift)
     mat_runs, id_runs = _runs(prims.tri_mat), _runs(prims.tri_ids)
     tri_mat = np.repeat(mat_runs[:, 0], mat_runs[:, 1]).astype(np.int32)
     # Flat ids: each object's first id plus the face's number within it
@@ -282,6 +230,7 @@ def pack_scene(scene: Scene, *, camera_relative: bool = True) -> Packed:
         arr(_camera_rows(scene, eye, shift)), idx(prims.sphere_ids), idx(prims.plane_ids), tri_ids,
         ellipsoids=_ellipsoid_rows(prims, shift), ellipsoid_mat=idx(prims.ellipsoid_mat),
         ellipsoid_ids=idx(prims.ellipsoid_ids), triangle_normals=corners,
+        instances=pack_instances(prims.instanced, shift),
     )  # fmt: skip
 
 
@@ -295,6 +244,8 @@ class DeviceScene:
     triangle_ids: np.ndarray
     bvh_seconds: float
     ellipsoid_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    instance_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    shape_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
 
 
 def _bvh_for(lo: np.ndarray, hi: np.ndarray, real) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -366,4 +317,7 @@ def device_scene(packed: Packed, real, *, bvh: bool) -> DeviceScene:
         ellipsoids=ells.reshape(-1, 4), ellipsoid_mat=e_mat, n_ellipsoids=len(e_mat),
         triangle_normals=corners.reshape(-1, 4), n_normals=len(corners),
     )  # fmt: skip
-    return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t, e_ids)
+    inst = device_instances(packed.instances, real, bvh=bvh)
+    arrays.update(inst.arrays)
+    return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t, e_ids,
+                       inst.instance_ids, inst.shape_faces)  # fmt: skip

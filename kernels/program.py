@@ -46,6 +46,7 @@ class Features:
     triangles: bool = True
     ellipsoids: bool = True  # spheres under a transform
     normals: bool = True  # vertex normals on some triangles
+    instances: bool = True  # meshes sharing a shape (kernels/instancing.py)
     shadows: bool | None = None
     max_depth: int | None = None
     spp_k: int | None = None
@@ -85,6 +86,7 @@ class Features:
             "HAS_TRIANGLES": self.triangles,
             "HAS_ELLIPSOIDS": self.ellipsoids,
             "HAS_NORMALS": self.normals and self.triangles,
+            "HAS_INSTANCES": self.instances and self.triangles,
             "SHADOWS": self.shadows,
             "MAX_DEPTH": self.max_depth,
             "SPP_K": self.spp_k,

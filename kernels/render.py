@@ -19,6 +19,7 @@ import pyopencl as cl
 
 from kernels import abi
 from kernels.device import select_device
+from kernels.instancing import instanced_keys
 from kernels.pack import DeviceScene, Packed, device_scene, pack_scene
 from kernels.program import Features, build_program
 from kernels.scene import Mesh, Plane, Scene, Sphere, Triangle
@@ -75,6 +76,7 @@ def scene_features(scene: Scene, *, robust: bool = True) -> Features:
         triangles=bool(kinds & {Triangle, Mesh}),
         ellipsoids=any(o.transform is not None for o in spheres),
         normals=any(isinstance(o, Mesh) and o.arrays.normals is not None for o in scene.objects),
+        instances=bool(instanced_keys(scene)),
         shadows=scene.render.shadows and bool(scene.lights),
         max_depth=scene.render.max_depth,
         spp_k=scene.render.grid,
@@ -127,16 +129,20 @@ class Renderer:
         feats, program, _, dev = self._prepare(scene, robust, features, ())
         cam = scene.camera
         ids = np.empty((cam.height, cam.width), dtype=np.int32)
+        inst = np.empty_like(ids)
         out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, ids.nbytes)
+        inst_out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, inst.nbytes)
         kernel = cl.Kernel(program, "primary_hits")
         bw, bh = feats.block
-        values = {**dev.arrays, "width": cam.width, "height": cam.height, "ids": out}
+        values = {**dev.arrays, "width": cam.width, "height": cam.height, "ids": out,
+                  "inst_ids": inst_out}  # fmt: skip
         # NOTE: the kernel does not own its arguments: keep them alive until it ran
         args = abi.kernel_args(abi.PRIMARY_HITS, values, self._buffer)
         kernel.set_args(*args)
         grid = (_pad(-(-cam.width // bw)), -(-cam.height // bh))
         cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE)
         cl.enqueue_copy(self.queue, ids, out)
+        cl.enqueue_copy(self.queue, inst, inst_out)
         del args
         # Map (kind, index within kind) to the document's flattened numbering
         kind, index = abi.decode_hits(ids)
@@ -148,8 +154,11 @@ class Renderer:
         }
         result = np.full(ids.shape, -1, dtype=np.int32)
         for k, flat in table.items():
-            sel = (ids >= 0) & (kind == k)
+            sel = (ids >= 0) & (kind == k) & (inst < 0)
             result[sel] = flat[index[sel]]
+        # An instance's face: the instance's first id plus the face's number in its shape
+        sel = (ids >= 0) & (inst >= 0)
+        result[sel] = dev.instance_ids[inst[sel]] + dev.shape_faces[index[sel]]
         return result
 
     def _run_tiles(self, kernel, feats: Features, width: int, height: int, tile_rows,

@@ -12,6 +12,13 @@
  *   triangle_normals  (HAS_NORMALS) real4 (unit normal at v0, v1, v2; w 1) per
  *              triangle in the triangles' order, w 0 for a flat face; none
  *              at all (n_normals 0) when no triangle has them
+ *   shape_triangles, shape_normals, shape_box, shape_link  (HAS_INSTANCES)
+ *              the shared shapes' triangles in object space as above, each
+ *              shape's BVH in the shared arrays (links already offset)
+ *   instances  real4 (row i of A^-1, b_i) for i = 0, 1, 2 per instance, the
+ *              map world -> object u = A^-1 (p - b); instance_info int4 (root
+ *              node, material, first triangle, count); instance_box/_link
+ *              the top-level BVH over the instances' world boxes
  *   *_box      real4 lo, real4 hi per BVH node (rounded outwards)
  *   *_link     int2 per node, root first: leaf (first primitive, count > 0);
  *              interior (left child, -right child)
@@ -47,6 +54,9 @@ typedef struct {
 #if HAS_NORMALS
     realv bu, bv;          // a triangle's barycentric (u, v) at the hit
 #endif
+#if HAS_INSTANCES
+    intv inst;             // the instance of a shape's triangle (g*: in object space), or -1
+#endif
 } HitV;
 
 /* No hit yet, for lanes with t_max > 0; the others are inactive. */
@@ -57,13 +67,19 @@ inline HitV no_hit(realv t_max) {
 #if HAS_NORMALS
     hit.bu = hit.bv = SPLAT(0);
 #endif
+#if HAS_INSTANCES
+    hit.inst = (intv)(-1);
+#endif
     return hit;
 }
 
 /* Record a hit where ok: the primitive's identity, material and normal data.
  * NOTE: shadow queries never read mat and g*, so inlining drops their selects. */
-inline void keep(HitV *hit, rmask ok, realv t, int kind, int i, int mat, real4 geo) {
+inline void keep(HitV *hit, rmask ok, realv t, int kind, int i, int mat, real4 geo, int inst) {
     intv iok = IMASK(ok);
+#if HAS_INSTANCES
+    hit->inst = SEL(hit->inst, (intv)(inst), iok);
+#endif
     hit->t = SEL(hit->t, t, ok);
     hit->kind = SEL(hit->kind, (intv)(kind), iok);
     hit->index = SEL(hit->index, (intv)(i), iok);
@@ -80,7 +96,28 @@ typedef struct {
     intv kind;
     intv index;
     intv far_only;
+#if HAS_INSTANCES
+    intv inst;
+#endif
 } SkipV;
+
+/* Nothing to skip (a camera ray). */
+inline SkipV skip_nothing(void) {
+    SkipV s = {(intv)(KIND_NONE), (intv)(-1), (intv)(0)};
+#if HAS_INSTANCES
+    s.inst = (intv)(-1);
+#endif
+    return s;
+}
+
+/* Skip the primitive of each lane's hit (far_only: left inwards, a closed surface). */
+inline SkipV skip_hit(const HitV *hit, intv far_only) {
+    SkipV s = {hit->kind, hit->index, far_only};
+#if HAS_INSTANCES
+    s.inst = hit->inst;
+#endif
+    return s;
+}
 
 /* The stable roots t0, t1 of |f + t d| = r (Ray Tracing Gems, ch. 7), for
  * the lanes where *valid (false where the ray misses); a = d.d, inv_a = 1 / a.
@@ -130,7 +167,7 @@ inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int
     if (!stable_roots(f, d, a, inv_a, r, &valid, &t0, &t1)) return;
     realv t = closed_root(t0, t1, valid, KIND_SPHERE, i, skip);
     rmask ok = (t > SPLAT(T_MIN)) & (t < hit->t);
-    keep(hit, ok, t, KIND_SPHERE, i, mat, s);
+    keep(hit, ok, t, KIND_SPHERE, i, mat, s, -1);
 #else
     // Solve the textbook quadratic b^2 - 4ac, assuming |d| = 1
     realv b = R(2) * v3_dot(f, d);
@@ -145,8 +182,16 @@ inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int
     realv tf = fmax(t0, t1);
     realv t = SEL(tn, tf, tn <= SPLAT(T_MIN));
     rmask ok = valid & (t > SPLAT(T_MIN)) & (t < hit->t);
-    keep(hit, ok, t, KIND_SPHERE, i, mat, s);
+    keep(hit, ok, t, KIND_SPHERE, i, mat, s, -1);
 #endif
+}
+
+/* The rays mapped by u = A^-1 (p - b), rows r* = (row of A^-1, b_i): o' = A^-1 (o - b),
+ * d' = A^-1 d (not unit), so that a point keeps its ray parameter t. */
+inline void map_ray(real4 r0, real4 r1, real4 r2, v3 o, v3 d, v3 *oo, v3 *dd) {
+    v3 f = v3_make(o.x - r0.w, o.y - r1.w, o.z - r2.w);
+    *oo = v3_make(v3_dots(f, r0.xyz), v3_dots(f, r1.xyz), v3_dots(f, r2.xyz));
+    *dd = v3_make(v3_dots(d, r0.xyz), v3_dots(d, r1.xyz), v3_dots(d, r2.xyz));
 }
 
 #if HAS_ELLIPSOIDS
@@ -156,9 +201,8 @@ inline void hit_sphere(HitV *hit, v3 o, v3 d, realv a, realv inv_a, real4 s, int
  * (A^-1)^T u (not unit; surface_at normalises it). */
 inline void hit_ellipsoid(HitV *hit, v3 o, v3 d, real4 r0, real4 r1, real4 r2, int i, int mat,
                           SkipV skip) {
-    v3 f = v3_make(o.x - r0.w, o.y - r1.w, o.z - r2.w);
-    v3 fo = v3_make(v3_dots(f, r0.xyz), v3_dots(f, r1.xyz), v3_dots(f, r2.xyz));
-    v3 dd = v3_make(v3_dots(d, r0.xyz), v3_dots(d, r1.xyz), v3_dots(d, r2.xyz));
+    v3 fo, dd;
+    map_ray(r0, r1, r2, o, d, &fo, &dd);
     realv a = v3_dot(dd, dd);
     rmask valid;
     realv t0, t1;
@@ -176,6 +220,9 @@ inline void hit_ellipsoid(HitV *hit, v3 o, v3 d, real4 r0, real4 r1, real4 r2, i
     hit->gy = SEL(hit->gy, u.x * r0.y + u.y * r1.y + u.z * r2.y, ok);
     hit->gz = SEL(hit->gz, u.x * r0.z + u.y * r1.z + u.z * r2.z, ok);
     hit->gw = SEL(hit->gw, SPLAT(0), ok);
+#if HAS_INSTANCES
+    hit->inst = SEL(hit->inst, (intv)(-1), iok);
+#endif
 }
 #endif
 
@@ -187,13 +234,14 @@ inline void hit_plane(HitV *hit, v3 o, v3 d, real3 p, real3 n, int i, int mat, S
 #if BRASS_ROBUST
     ok &= NOT(RMASK((skip.kind == KIND_PLANE) & (skip.index == i)));
 #endif
-    keep(hit, ok, t, KIND_PLANE, i, mat, (real4)(n, dot(p, n)));
+    keep(hit, ok, t, KIND_PLANE, i, mat, (real4)(n, dot(p, n)), -1);
 }
 
 /* Intersect the rays with one two-sided triangle v0, v0 + e1, v0 + e2
- * (Moller-Trumbore); the w components carry its unit normal. */
+ * (Moller-Trumbore); the w components carry its unit normal.  inst: the
+ * instance whose object space o, d are in, or -1 for a world triangle. */
 inline void hit_triangle(HitV *hit, v3 o, v3 d, real4 v0w, real4 e1w, real4 e2w, int i, int mat,
-                         SkipV skip) {
+                         SkipV skip, int inst) {
     real3 v0 = v0w.xyz, e1 = e1w.xyz, e2 = e2w.xyz;
     v3 p = v3_cross_s(d, e2);
     realv det = v3_dots(p, e1);
@@ -206,10 +254,14 @@ inline void hit_triangle(HitV *hit, v3 o, v3 d, real4 v0w, real4 e1w, real4 e2w,
     rmask ok = (det != SPLAT(0)) & (u >= SPLAT(0)) & (u <= SPLAT(1)) & (v >= SPLAT(0)) &
                (u + v <= SPLAT(1)) & (t > SPLAT(T_MIN)) & (t < hit->t);
 #if BRASS_ROBUST
+#if HAS_INSTANCES
+    ok &= NOT(RMASK((skip.kind == KIND_TRIANGLE) & (skip.index == i) & (skip.inst == inst)));
+#else
     ok &= NOT(RMASK((skip.kind == KIND_TRIANGLE) & (skip.index == i)));
 #endif
+#endif
     real3 n = (real3)(v0w.w, e1w.w, e2w.w);
-    keep(hit, ok, t, KIND_TRIANGLE, i, mat, (real4)(n, dot(n, v0)));
+    keep(hit, ok, t, KIND_TRIANGLE, i, mat, (real4)(n, dot(n, v0)), inst);
 #if HAS_NORMALS
     hit->bu = SEL(hit->bu, u, ok);
     hit->bv = SEL(hit->bv, v, ok);
@@ -262,9 +314,10 @@ inline v3 slab_inverse(v3 d) {
                    SPLAT(1) / SEL(d.z, copysign(tiny, d.z), fabs(d.z) < tiny));
 }
 
-/* Intersect with primitive k of `kind` (a sphere, an ellipsoid or a triangle). */
+/* Intersect with primitive k of `kind` (a sphere, an ellipsoid, a triangle, or
+ * a shared shape's triangle seen through instance inst with material inst_mat). */
 inline void hit_primitive(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, realv a,
-                          realv inv_a, int k, SkipV skip) {
+                          realv inv_a, int k, SkipV skip, int inst, int inst_mat) {
     if (kind == KIND_SPHERE)
         hit_sphere(hit, o, d, a, inv_a, g->spheres[k], k, g->sphere_mat[k], skip);
 #if HAS_ELLIPSOIDS
@@ -272,16 +325,37 @@ inline void hit_primitive(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, re
         hit_ellipsoid(hit, o, d, g->ellipsoids[3 * k], g->ellipsoids[3 * k + 1],
                       g->ellipsoids[3 * k + 2], k, g->ellipsoid_mat[k], skip);
 #endif
+#if HAS_INSTANCES
+    else if (kind == KIND_SHAPE)
+        hit_triangle(hit, o, d, g->shape_triangles[3 * k], g->shape_triangles[3 * k + 1],
+                     g->shape_triangles[3 * k + 2], k, inst_mat, skip, inst);
+#endif
     else
         hit_triangle(hit, o, d, g->triangles[3 * k], g->triangles[3 * k + 1],
-                     g->triangles[3 * k + 2], k, g->triangle_mat[k], skip);
+                     g->triangles[3 * k + 2], k, g->triangle_mat[k], skip, -1);
 }
 
-/* Walk the BVH of `kind` with all lanes, testing each primitive of every
- * leaf whose box some live lane enters before its current hit.  With
- * any_hit, lanes that found a hit retire at once (shadow rays). */
-inline void traverse(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, v3 inv, realv a,
-                     realv inv_a, SkipV skip, int any_hit, rmask *occluded) {
+/* Whether some live lane's slab interval of box `node` starts before its exit
+ * and its current hit. */
+inline int enters(global const real4 *box, int node, v3 o, v3 inv, realv t_hit) {
+    real4 lo = box[2 * node], hi = box[2 * node + 1];
+    realv tx0 = (lo.x - o.x) * inv.x, tx1 = (hi.x - o.x) * inv.x;
+    realv ty0 = (lo.y - o.y) * inv.y, ty1 = (hi.y - o.y) * inv.y;
+    realv tz0 = (lo.z - o.z) * inv.z, tz1 = (hi.z - o.z) * inv.z;
+    realv t_in = fmax(fmax(fmin(tx0, tx1), fmin(ty0, ty1)), fmax(fmin(tz0, tz1), SPLAT(0)));
+    realv t_out = fmin(fmin(fmax(tx0, tx1), fmax(ty0, ty1)), fmax(tz0, tz1));
+    // Widen the exit a little: the slab arithmetic rounds (pbrt's 1+2g3)
+    t_out = fmin(t_out * SPLAT(SLAB_WIDEN), t_hit);
+    return ANY(t_in <= t_out);
+}
+
+/* Walk the BVH of `kind` from node `root` with all lanes, testing each
+ * primitive of every leaf whose box some live lane enters before its
+ * current hit.  With any_hit, lanes that found a hit retire at once (shadow
+ * rays).  inst, inst_mat: the instance of a KIND_SHAPE walk (else unused). */
+inline void traverse(const Geometry *g, int kind, int root, int inst, int inst_mat, HitV *hit,
+                     v3 o, v3 d, v3 inv, realv a, realv inv_a, SkipV skip, int any_hit,
+                     rmask *occluded) {
     global const real4 *box = kind == KIND_SPHERE ? g->sphere_box : g->triangle_box;
     global const int2 *link = kind == KIND_SPHERE ? g->sphere_link : g->triangle_link;
 #if HAS_ELLIPSOIDS
@@ -290,31 +364,81 @@ inline void traverse(const Geometry *g, int kind, HitV *hit, v3 o, v3 d, v3 inv,
         link = g->ellipsoid_link;
     }
 #endif
+#if HAS_INSTANCES
+    if (kind == KIND_SHAPE) {
+        box = g->shape_box;
+        link = g->shape_link;
+    }
+#endif
     int stack[BVH_STACK];
-    int sp = 0, node = 0;
+    int sp = 0, node = root;
     for (;;) {
-        real4 lo = box[2 * node], hi = box[2 * node + 1];
-        realv tx0 = (lo.x - o.x) * inv.x, tx1 = (hi.x - o.x) * inv.x;
-        realv ty0 = (lo.y - o.y) * inv.y, ty1 = (hi.y - o.y) * inv.y;
-        realv tz0 = (lo.z - o.z) * inv.z, tz1 = (hi.z - o.z) * inv.z;
-        realv t_in = fmax(fmax(fmin(tx0, tx1), fmin(ty0, ty1)), fmax(fmin(tz0, tz1), SPLAT(0)));
-        realv t_out = fmin(fmin(fmax(tx0, tx1), fmax(ty0, ty1)), fmax(tz0, tz1));
-        // Widen the exit a little: the slab arithmetic rounds (pbrt's 1+2g3)
-        t_out = fmin(t_out * SPLAT(SLAB_WIDEN), hit->t);
-        if (ANY(t_in <= t_out)) {
+        if (enters(box, node, o, inv, hit->t)) {
             int2 l = link[node];
             if (l.y < 0) {
                 stack[sp++] = -l.y;
                 node = l.x;
                 continue;
             }
-            for (int k = l.x; k < l.x + l.y; ++k) hit_primitive(g, kind, hit, o, d, a, inv_a, k, skip);
+            for (int k = l.x; k < l.x + l.y; ++k)
+                hit_primitive(g, kind, hit, o, d, a, inv_a, k, skip, inst, inst_mat);
             if (any_hit && retire(hit, occluded)) break;
         }
         if (sp == 0) break;
         node = stack[--sp];
     }
 }
+
+#if HAS_INSTANCES
+/* Test the rays against instance k: mapped into its object space, its
+ * shape's BVH walked (or, brute force, every triangle of it). */
+inline void hit_instance(const Geometry *g, int k, HitV *hit, v3 o, v3 d, SkipV skip,
+                         int any_hit, rmask *occluded) {
+    v3 oo, dd;
+    map_ray(g->instances[3 * k], g->instances[3 * k + 1], g->instances[3 * k + 2], o, d, &oo, &dd);
+    int4 info = g->instance_info[k];
+    realv zero = SPLAT(0);
+    if (BRUTE_FORCE) {
+        for (int j = info.z; j < info.z + info.w; ++j)
+            hit_primitive(g, KIND_SHAPE, hit, oo, dd, zero, zero, j, skip, k, info.y);
+        if (any_hit) retire(hit, occluded);
+    } else {
+        traverse(g, KIND_SHAPE, info.x, k, info.y, hit, oo, dd, slab_inverse(dd), zero, zero,
+                 skip, any_hit, occluded);
+    }
+}
+
+/* Walk the top-level BVH over the instances (world space), each instance
+ * whose box a live lane enters tested by hit_instance. */
+inline void traverse_instances(const Geometry *g, HitV *hit, v3 o, v3 d, v3 inv, SkipV skip,
+                               int any_hit, rmask *occluded) {
+    if (BRUTE_FORCE) {
+        for (int k = 0; k < g->n_instances; ++k) {
+            hit_instance(g, k, hit, o, d, skip, any_hit, occluded);
+            if (any_hit && !ANY(hit->t > SPLAT(0))) return;
+        }
+        return;
+    }
+    int stack[BVH_STACK];
+    int sp = 0, node = 0;
+    for (;;) {
+        if (enters(g->instance_box, node, o, inv, hit->t)) {
+            int2 l = g->instance_link[node];
+            if (l.y < 0) {
+                stack[sp++] = -l.y;
+                node = l.x;
+                continue;
+            }
+            for (int k = l.x; k < l.x + l.y; ++k) {
+                hit_instance(g, k, hit, o, d, skip, any_hit, occluded);
+                if (any_hit && !ANY(hit->t > SPLAT(0))) return;
+            }
+        }
+        if (sp == 0) break;
+        node = stack[--sp];
+    }
+}
+#endif
 
 /* Find each lane's nearest surface with t in (T_MIN, hit->t); lanes with
  * hit->t < 0 are inactive.  With any_hit, stop each lane at its first hit
@@ -337,12 +461,12 @@ inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int 
     if (BRUTE_FORCE || g->n_spheres <= BVH_LEAF) {
         // A single leaf (or no tree): test every sphere
         for (int k = 0; k < g->n_spheres; ++k)
-            hit_primitive(g, KIND_SPHERE, hit, o, d, a, inv_a, k, skip);
+            hit_primitive(g, KIND_SPHERE, hit, o, d, a, inv_a, k, skip, -1, 0);
         if (any_hit) retire(hit, occluded);
     } else {
         inv = slab_inverse(d);
         have_inv = 1;
-        traverse(g, KIND_SPHERE, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
+        traverse(g, KIND_SPHERE, 0, -1, 0, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
     }
     if (any_hit && !ANY(hit->t > SPLAT(0))) return;
 #else
@@ -351,23 +475,30 @@ inline void intersect(const Geometry *g, HitV *hit, v3 o, v3 d, SkipV skip, int 
 #if HAS_ELLIPSOIDS
     if (BRUTE_FORCE || g->n_ellipsoids <= BVH_LEAF) {
         for (int k = 0; k < g->n_ellipsoids; ++k)
-            hit_primitive(g, KIND_ELLIPSOID, hit, o, d, a, inv_a, k, skip);
+            hit_primitive(g, KIND_ELLIPSOID, hit, o, d, a, inv_a, k, skip, -1, 0);
         if (any_hit) retire(hit, occluded);
     } else {
         if (!have_inv) inv = slab_inverse(d);
         have_inv = 1;
-        traverse(g, KIND_ELLIPSOID, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
+        traverse(g, KIND_ELLIPSOID, 0, -1, 0, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
     }
     if (any_hit && !ANY(hit->t > SPLAT(0))) return;
 #endif
 #if HAS_TRIANGLES
     if (BRUTE_FORCE) {
         for (int k = 0; k < g->n_triangles; ++k)
-            hit_primitive(g, KIND_TRIANGLE, hit, o, d, a, inv_a, k, skip);
+            hit_primitive(g, KIND_TRIANGLE, hit, o, d, a, inv_a, k, skip, -1, 0);
         if (any_hit) retire(hit, occluded);
     } else if (g->n_triangles > 0) {
         if (!have_inv) inv = slab_inverse(d);
-        traverse(g, KIND_TRIANGLE, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
+        traverse(g, KIND_TRIANGLE, 0, -1, 0, hit, o, d, inv, a, inv_a, skip, any_hit, occluded);
+    }
+#endif
+#if HAS_INSTANCES
+    if (g->n_instances > 0) {
+        if (any_hit && !ANY(hit->t > SPLAT(0))) return;
+        if (!have_inv) inv = slab_inverse(d);
+        traverse_instances(g, hit, o, d, inv, skip, any_hit, occluded);
     }
 #endif
 }

@@ -113,24 +113,78 @@ typedef struct {
     rmask is_closed;   // a sphere or an ellipsoid: a ray may leave it inwards
 } Surface;
 
+#if HAS_INSTANCES
+/* An object-space normal n brought to world space by instance k: (A^-1)^T n. */
+inline real3 to_world(const Geometry *g, int k, real3 n) {
+    global const real4 *r = g->instances + 3 * k;
+    return n.x * r[0].xyz + n.y * r[1].xyz + n.z * r[2].xyz;
+}
+
+/* A corner normal of instance k's shape in world space, unit (as the host
+ * makes a mesh's normals unit after the transform); w kept. */
+inline real4 world_corner(const Geometry *g, int k, real4 n) {
+    if (n.w == R(0)) return n;
+    return (real4)(normalize(to_world(g, k, n.xyz)), n.w);
+}
+
+/* The world plane (unit normal, offset) of each instanced lane's hit, whose
+ * record holds the object-space plane n.x = w: with m = (A^-1)^T n, the
+ * world plane is m.(p - b) = w. */
+inline void instance_plane(const Geometry *g, const HitV *hit, rmask on, v3 *c, realv *gw) {
+    int inst[LANES];
+    real cx[LANES], cy[LANES], cz[LANES], w[LANES];
+    VSTORE(SEL((intv)(-1), hit->inst, IMASK(on)), inst);
+    VSTORE(c->x, cx);
+    VSTORE(c->y, cy);
+    VSTORE(c->z, cz);
+    VSTORE(*gw, w);
+    for (int k = 0; k < LANES; ++k) {
+        if (inst[k] < 0) continue;
+        global const real4 *r = g->instances + 3 * inst[k];
+        real3 m = to_world(g, inst[k], (real3)(cx[k], cy[k], cz[k]));
+        real len = length(m);
+        real3 b = (real3)(r[0].w, r[1].w, r[2].w);
+        cx[k] = m.x / len;
+        cy[k] = m.y / len;
+        cz[k] = m.z / len;
+        w[k] = (w[k] + dot(m, b)) / len;
+    }
+    *c = v3_make(VLOAD(cx), VLOAD(cy), VLOAD(cz));
+    *gw = VLOAD(w);
+}
+#endif
+
 #if HAS_NORMALS
 /* The interpolated vertex normal b0 n_a + b1 n_b + b2 n_c (not unit) of each
  * lane's triangle hit, and in *smooth the lanes that have one (a triangle
- * with vertex normals); the corner normals are gathered lane by lane. */
+ * with vertex normals); the corner normals are gathered lane by lane, an
+ * instance's brought to world space first. */
 inline v3 corner_mix(const Geometry *g, const HitV *hit, rmask live, rmask *smooth) {
-    int kinds[LANES], idx[LANES], on[LANES];
+    int kinds[LANES], idx[LANES], on[LANES], inst[LANES];
     real u[LANES], v[LANES], mx[LANES], my[LANES], mz[LANES];
     VSTORE(SEL((intv)(KIND_NONE), hit->kind, IMASK(live)), kinds);
     VSTORE(hit->index, idx);
     VSTORE(hit->bu, u);
     VSTORE(hit->bv, v);
+#if HAS_INSTANCES
+    VSTORE(hit->inst, inst);
+#else
+    for (int k = 0; k < LANES; ++k) inst[k] = -1;
+#endif
     for (int k = 0; k < LANES; ++k) {
         real4 na = (real4)(R(0)), nb = na, nc = na;
-        if (kinds[k] == KIND_TRIANGLE) {
+        if (kinds[k] == KIND_TRIANGLE && inst[k] < 0 && g->n_normals > 0) {
             na = g->triangle_normals[3 * idx[k]];
             nb = g->triangle_normals[3 * idx[k] + 1];
             nc = g->triangle_normals[3 * idx[k] + 2];
         }
+#if HAS_INSTANCES
+        if (kinds[k] == KIND_TRIANGLE && inst[k] >= 0 && g->n_shape_normals > 0) {
+            na = world_corner(g, inst[k], g->shape_normals[3 * idx[k]]);
+            nb = world_corner(g, inst[k], g->shape_normals[3 * idx[k] + 1]);
+            nc = world_corner(g, inst[k], g->shape_normals[3 * idx[k] + 2]);
+        }
+#endif
         real w = R(1) - u[k] - v[k];
         on[k] = na.w != R(0) ? -1 : 0;  // a vector mask's true, which RMASK widens
         mx[k] = w * na.x + u[k] * nb.x + v[k] * nc.x;
@@ -153,7 +207,13 @@ inline Surface surface_at(const Geometry *g, const HitV *hit, v3 o, v3 d, rmask 
     rmask is_sphere = RMASK(hit->kind == KIND_SPHERE);
     rmask is_closed = is_sphere;
     v3 c = v3_make(hit->gx, hit->gy, hit->gz);
-    realv inv_r = SPLAT(1) / SEL(SPLAT(1), hit->gw, is_sphere);
+    realv gw = hit->gw;
+#if HAS_INSTANCES
+    // An instance's triangle was hit in object space: its plane to world space
+    rmask in_inst = live & RMASK(hit->inst >= 0);
+    if (ANY(in_inst)) instance_plane(g, hit, in_inst, &c, &gw);
+#endif
+    realv inv_r = SPLAT(1) / SEL(SPLAT(1), gw, is_sphere);
     v3 ng = v3_select(c, v3_scale(v3_sub(p, c), inv_r), is_sphere);
 #if HAS_ELLIPSOIDS
     // An ellipsoid's hit carries its outward normal (A^-1)^T u, not unit
@@ -165,7 +225,7 @@ inline Surface surface_at(const Geometry *g, const HitV *hit, v3 o, v3 d, rmask 
     // Snap a plane's or triangle's hit onto its plane: o + t d carries t's rounding,
     // 1/sin(angle) ulps on a sliver triangle, more than the ulp offset covers
     // (a sliver's coplanar neighbour then shadows it)
-    p = v3_sub(p, v3_scale(c, SEL(v3_dot(c, p) - hit->gw, SPLAT(0), is_closed)));
+    p = v3_sub(p, v3_scale(c, SEL(v3_dot(c, p) - gw, SPLAT(0), is_closed)));
 #endif
     rmask back = v3_dot(ng, d) > SPLAT(0);
     sf.p = p;
@@ -177,7 +237,12 @@ inline Surface surface_at(const Geometry *g, const HitV *hit, v3 o, v3 d, rmask 
     // turned to the facing Ng's side; a zero mix keeps Ng.  Only shading and the
     // mirror direction use it: offsets and self-exclusion stay geometric.
     rmask tri = live & RMASK(hit->kind == KIND_TRIANGLE);
-    if (g->n_normals > 0 && ANY(tri)) {
+#if HAS_INSTANCES
+    int any_normals = g->n_normals > 0 || g->n_shape_normals > 0;
+#else
+    int any_normals = g->n_normals > 0;
+#endif
+    if (any_normals && ANY(tri)) {
         rmask smooth;
         v3 m = corner_mix(g, hit, tri, &smooth);
         realv len2 = v3_dot(m, m);
@@ -214,7 +279,7 @@ inline v3 shade(const Geometry *g, global const real4 *lights, int n_lights, rea
             // Stop short of the light by pbrt's ShadowEpsilon, or go on forever
             realv t_max = is_point ? (R(1) - R(SHADOW_EPSILON)) * dist : SPLAT(T_FAR);
             rmask inward = v3_dot(l, ng) < SPLAT(0);
-            SkipV self = {hit->kind, hit->index, IMASK(sf->is_closed & inward)};
+            SkipV self = skip_hit(hit, IMASK(sf->is_closed & inward));
             v3 origin = offset_ray(p, v3_select(ng, v3_neg(ng), inward));
             HitV sh = no_hit(SEL(SPLAT(-1), t_max, lit));
             rmask blocked = (rmask)(0);
@@ -237,7 +302,7 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
                 int shadows) {
     v3 colour = v3_splat((real3)(R(0)));
     v3 weight = v3_splat((real3)(R(1)));
-    SkipV skip = {(intv)(KIND_NONE), (intv)(-1), (intv)(0)};
+    SkipV skip = skip_nothing();
     rmask active = ALL_LANES;
 
     for (int depth = 0; depth <= DEPTH_LIMIT; ++depth) {
@@ -269,9 +334,7 @@ inline v3 trace(const Geometry *g, global const real4 *materials, global const r
         weight = v3_scale(weight, s.kr);
         d = v3_sub(d, v3_scale(sf.n, R(2) * v3_dot(d, sf.n)));
         rmask inward = v3_dot(d, sf.ng) < SPLAT(0);
-        skip.kind = hit.kind;
-        skip.index = hit.index;
-        skip.far_only = IMASK(sf.is_closed & inward);
+        skip = skip_hit(&hit, IMASK(sf.is_closed & inward));
         o = offset_ray(sf.p, v3_select(sf.ng, v3_neg(sf.ng), inward));
     }
     return colour;
@@ -336,16 +399,22 @@ kernel void primary_hits(PRIMARY_HITS_PARAMS) {
     real3 f = camera[1].xyz, r = camera[2].xyz, up = camera[3].xyz;
     v3 d = v3_normalize(v3_make(f.x + u * r.x + w * up.x, f.y + u * r.y + w * up.y,
                                 f.z + u * r.z + w * up.z));
-    SkipV none = {(intv)(KIND_NONE), (intv)(-1), (intv)(0)};
+    SkipV none = skip_nothing();
     HitV hit = no_hit(SPLAT(T_FAR));
     rmask unused = (rmask)(0);
     intersect(&g, &hit, v3_splat(camera[0].xyz), d, none, 0, &unused);
-    int kinds[LANES], idx[LANES];
+    int kinds[LANES], idx[LANES], inst[LANES];
     VSTORE(hit.kind, kinds);
     VSTORE(hit.index, idx);
+#if HAS_INSTANCES
+    VSTORE(hit.inst, inst);
+#else
+    for (int k = 0; k < LANES; ++k) inst[k] = -1;
+#endif
     for (int k = 0; k < LANES; ++k) {
         int x = bx * BLOCK_W + k % BLOCK_W, y = by * BLOCK_H + k / BLOCK_W;
         if (x >= width || y >= height) continue;
         ids[(size_t)y * width + x] = kinds[k] == KIND_NONE ? -1 : (kinds[k] << HIT_KIND_SHIFT) + idx[k];
+        inst_ids[(size_t)y * width + x] = kinds[k] == KIND_NONE ? -1 : inst[k];
     }
 }

@@ -88,6 +88,17 @@ def rev2_scenes() -> dict:
                     ellipsoid([0, 0, 0], 0.4, affine(spin, far + [1.6, 0, 0.5]), "mirror"),
                     floor]  # fmt: skip
     s["transformed far from origin"] = d
+    d = base(shadows=True, max_depth=2)
+    d["camera"]["position"] = (far + [0, 1.5, 5]).tolist()
+    d["camera"]["look_at"] = (far + [0, 0, 0]).tolist()
+    d["lights"] = [{"type": "point", "position": (far + [-4, 5, 4]).tolist(), "intensity": 0.9}]
+    rng = np.random.default_rng(2)
+    for i in range(6):
+        m = rotation(rng.normal(size=3), 60 * i) @ np.diag(rng.uniform(0.3, 0.7, 3))
+        t = far + [-2.2 + 0.9 * i, -0.3, -0.8 * (i % 2)]
+        d["objects"].append(icosphere(1, ["mirror", "brass", "ruby"][i % 3], affine(m, t), i < 4))
+    d["objects"].append(floor)
+    s["instances far mirrors"] = d
     return s
 
 
@@ -146,7 +157,9 @@ def test_example_mesh_files_match_reference(renderer, accuracy_report, precision
     assert_close(scene, err, beyond, nans)
 
 
-@pytest.mark.parametrize("case", ["rotated ellipsoids mirrors", "smooth icospheres"])
+@pytest.mark.parametrize(
+    "case", ["rotated ellipsoids mirrors", "smooth icospheres", "instances far mirrors"]
+)
 def test_primary_hits_match_reference(renderer, case):
     """The kernel hits the reference's primitive (numbered as the document flattens)."""
     scene = parse_scene(SCENES[case])
@@ -157,9 +170,8 @@ def test_primary_hits_match_reference(renderer, case):
 
 def test_plain_build_matches_packet_on_rev2(renderer):
     """The one-lane brute-force build gathers the same normals and ellipsoids."""
-    scene = parse_scene(SCENES["rotated ellipsoids mirrors"])
-    smooth = parse_scene(SCENES["smooth icospheres"])
-    for sc in (scene, smooth):
+    names = ["rotated ellipsoids mirrors", "smooth icospheres", "instances far mirrors"]
+    for sc in map(parse_scene, (SCENES[n] for n in names)):
         packet = renderer.render(sc).image
         plain = renderer.render(
             sc, features=dataclasses.replace(scene_features(sc), packet=False)
@@ -242,3 +254,36 @@ def test_features_of_rev2_scenes():
     feats = scene_features(parse_scene(SCENES["smooth icospheres"]))
     assert feats.normals and not feats.ellipsoids and not feats.spheres
     assert "-DHAS_NORMALS=0" in Features(triangles=False).build_options()
+
+
+def test_instances_share_one_shape():
+    """100 instances of a 1280-face mesh: its triangles once, 16 words per instance."""
+    one = base()
+    one["objects"] = [icosphere(3, "brass", affine(np.eye(3), [0, 0, -5]))]
+    many = base()
+    rng = np.random.default_rng(4)
+    many["objects"] = [
+        icosphere(3, "brass", affine(np.diag(rng.uniform(0.5, 2, 3)), rng.normal(0, 50, 3)))
+        for _ in range(100)
+    ]
+    single = device_scene(pack_scene(parse_scene(one)), np.float32, bvh=True).arrays
+    shared = device_scene(pack_scene(parse_scene(many)), np.float32, bvh=True).arrays
+    assert single["n_triangles"] == 1280 and single["n_instances"] == 0
+    assert shared["n_triangles"] == 0 and shared["n_instances"] == 100
+    assert len(shared["shape_triangles"]) == 3 * 1280
+
+    def nbytes(arrays):
+        return sum(a.nbytes for a in arrays.values() if isinstance(a, np.ndarray))
+
+    assert nbytes(shared) <= nbytes(single) + 100 * 64 + len(shared["instance_box"]) * 16 + 2048
+
+
+def test_instanced_numbering_matches_the_document():
+    """An instance's faces keep the flat ids of the document (primary_hits' numbering)."""
+    doc = base()
+    doc["objects"] = [sphere([0, 0, 0], 1), icosphere(0, "brass", affine(np.eye(3), [2, 0, 0])),
+                      FLOOR, icosphere(0, "ruby", affine(np.eye(3) * 0.5, [-2, 0, 0]))]  # fmt: skip
+    packed = pack_scene(parse_scene(doc))
+    assert packed.instances.ids.tolist() == [1, 22]
+    assert packed.plane_ids.tolist() == [21] and len(packed.triangle_ids) == 0
+    assert scene_features(parse_scene(doc)).instances
