@@ -191,3 +191,38 @@ REV2_CASES = [
         grazing_smooth,
     ),
 ]
+
+
+def main(argv=None) -> int:
+    """Print the Markdown rows of docs/accuracy.md's Revision 2 section for these cases.
+
+    python -m benchmarks.hard_cases_rev2 [--width 128 --height 96]
+    """
+    import argparse
+
+    from benchmarks.accuracy_report import SHOWN, cell, md
+    from benchmarks.hard_cases import Judge, case_scene, measure, render_variant
+    from kernels.render import Renderer
+
+    ap = argparse.ArgumentParser(description="Revision 2 hard cases -> Markdown rows")
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--height", type=int, default=96)
+    args = ap.parse_args(argv)
+    renderer = Renderer()
+    print("| case | what | excl. | " + " | ".join(SHOWN) + " |")
+    print("|---|---|---|" + "---|" * len(SHOWN))
+    for case in REV2_CASES:
+        judge = Judge.of(case_scene(case, args.width, args.height, judge=True))
+        cells = []
+        for variant in SHOWN:
+            _, result, hits = render_variant(renderer, case, variant, args.width, args.height)
+            m = measure(result.image, hits, judge)
+            keep = m.passes(case.hit_miss_bound) or variant == "naive fp32"
+            cells.append(cell(m) if keep else f"**{cell(m)}**")
+        row = f"| {case.name} | {md(case.title)} | {judge.excluded.mean():.1%} | "
+        print(row + " | ".join(cells) + " |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

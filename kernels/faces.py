@@ -14,14 +14,25 @@ from dataclasses import dataclass
 import numpy as np
 
 from kernels.scene import Mesh, Triangle
-from kernels.scene_arrays import MeshArrays, apply_transform, normal_transform
+from kernels.scene_arrays import MeshArrays
 
 __all__ = ["Faces", "triangle_rows"]
 
 
-def _unit_rows(n: np.ndarray) -> np.ndarray:
-    """(3, V) of unit normals from (V, 3) (as Mesh.normal_array(): unit per vertex)."""
-    return np.ascontiguousarray((n / np.linalg.norm(n, axis=1, keepdims=True)).T)
+def _columns(transform, points: np.ndarray, *, normals: bool = False) -> np.ndarray:
+    """(3, V): points (V, 3) under M·p + t, or normals under (M⁻¹)ᵀ made unit per vertex.
+
+    The same maps as ``apply_transform`` and ``normal_transform`` (and
+    Mesh.normal_array()'s normalisation), as one (3, 3) @ (3, V) product on
+    the transposed points: several times faster than (V, 3) @ (3, 3).
+    """
+    cols = np.ascontiguousarray(points.T)
+    if transform is not None:
+        a = np.array(transform, np.float64)
+        cols = np.linalg.inv(a[:, :3]).T @ cols if normals else a[:, :3] @ cols + a[:, 3:]
+    if normals:
+        cols = cols / np.sqrt(np.einsum("ij,ij->j", cols, cols))
+    return cols
 
 
 @dataclass
@@ -42,18 +53,17 @@ class Faces:
         if isinstance(obj, Triangle):
             return cls(obj.world_vertices().T.copy(), np.arange(3)[:, None], None)
         arr = obj.arrays
-        world = apply_transform(obj.transform, arr.vertices)
         normals = None
         if arr.normals is not None:
-            normals = _unit_rows(normal_transform(obj.transform, arr.normals))
-        return cls(np.ascontiguousarray(world.T), np.ascontiguousarray(arr.faces[arr.kept].T),
-                   normals)  # fmt: skip
+            normals = _columns(obj.transform, arr.normals, normals=True)
+        return cls(_columns(obj.transform, arr.vertices),
+                   np.ascontiguousarray(arr.faces[arr.kept].T), normals)  # fmt: skip
 
     @classmethod
     def shape(cls, arr: MeshArrays) -> Faces:
         """A shape's faces in its own (object) space, for instancing."""
-        normals = None if arr.normals is None else _unit_rows(arr.normals)
-        return cls(np.ascontiguousarray(arr.vertices.T),
+        normals = None if arr.normals is None else _columns(None, arr.normals, normals=True)
+        return cls(_columns(None, arr.vertices),
                    np.ascontiguousarray(arr.faces[arr.kept].T), normals)  # fmt: skip
 
 

@@ -98,10 +98,19 @@ class Features:
         return options + abi.constant_options(self.lanes)
 
     def describe(self, n_spheres: int, n_planes: int, n_triangles: int, n_lights: int,
-                 shadows: bool, max_depth: int, spp: int) -> str:  # fmt: skip
-        """The variant string reported in a job's stats."""
+                 shadows: bool, max_depth: int, spp: int, *, n_ellipsoids: int = 0,
+                 n_instances: int = 0) -> str:  # fmt: skip
+        """The variant string reported in a job's stats.
+
+        ``n_triangles`` counts an instanced shape's triangles once per instance;
+        ellipsoids and instances are named only when the scene has them.
+        """
+        extra = "".join(
+            f"{name}={n} " for name, n in (("ellipsoids", n_ellipsoids), ("instances", n_instances))
+            if n
+        )  # fmt: skip
         return (
-            f"spheres={n_spheres} planes={n_planes} triangles={n_triangles} "
+            f"spheres={n_spheres} planes={n_planes} triangles={n_triangles} {extra}"
             f"lights={n_lights} shadows={int(shadows)} depth={max_depth} spp={spp} "
             f"{'fp64' if self.fp64 else 'fp32'}"
             f"{'' if self.robust else ' naive'}{'' if self.specialised else ' generic'}"

@@ -236,10 +236,12 @@ class Renderer:
         rays = scene.camera.width * scene.camera.height * scene.render.samples_per_pixel
         seconds = t_end - t_start
         a = dev.arrays
+        instanced = int(a["instance_info"][:, 3].sum()) if a["n_instances"] else 0
         variant = feats.describe(
-            a["n_spheres"], a["n_planes"], a["n_triangles"], len(scene.lights),
+            a["n_spheres"], a["n_planes"], a["n_triangles"] + instanced, len(scene.lights),
             scene.render.shadows and bool(scene.lights), scene.render.max_depth,
-            scene.render.samples_per_pixel,
+            scene.render.samples_per_pixel, n_ellipsoids=a["n_ellipsoids"],
+            n_instances=a["n_instances"],
         )  # fmt: skip
         return {
             "render_seconds": seconds,

@@ -287,3 +287,12 @@ def test_instanced_numbering_matches_the_document():
     assert packed.instances.ids.tolist() == [1, 22]
     assert packed.plane_ids.tolist() == [21] and len(packed.triangle_ids) == 0
     assert scene_features(parse_scene(doc)).instances
+
+
+def test_stats_count_instances_and_ellipsoids(renderer):
+    scene = parse_scene(resized(SCENES["instances far mirrors"], 16, 12))
+    kernel = renderer.render(scene).stats["kernel"]
+    assert "triangles=480 instances=6 lights=1" in kernel, kernel
+    scene = parse_scene(resized(SCENES["rotated ellipsoids mirrors"], 16, 12))
+    kernel = renderer.render(scene).stats["kernel"]
+    assert kernel.startswith("spheres=1 planes=1 triangles=0 ellipsoids=2 lights=1"), kernel
