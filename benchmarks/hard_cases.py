@@ -591,9 +591,9 @@ CASES: dict[str, HardCase] = {
 
 # The Revision 2 cases (smooth normals, transforms, ellipsoids, instances) live
 # beside this module; they use its building blocks, defined above.
-from benchmarks.hard_cases_rev2 import REV2_CASES  # noqa: E402
+from benchmarks.hard_cases_rev2 import rev2_cases  # noqa: E402
 
-CASES.update((c.name, c) for c in REV2_CASES)
+CASES.update((c.name, c) for c in rev2_cases())
 
 
 def case_scene(

@@ -1,7 +1,8 @@
 """The Revision 2 hard cases: smooth normals, transforms, ellipsoids, instances, OBJ polygons.
 
-Part of :data:`benchmarks.hard_cases.CASES` (that module adds these at its
-end; import the cases from there, not from here).  Same bounds as the
+Part of :data:`benchmarks.hard_cases.CASES` (that module adds
+:func:`rev2_cases` at its end).  The scenes use its building blocks, looked
+up when a scene is built, so either module may be imported first.  Same bounds as the
 others: robust fp32 within 2/255 on all but 0.1 % of the counted pixels, no
 NaN; fp64 within 1e-6.
 """
@@ -13,10 +14,21 @@ import math
 import numpy as np
 import trimesh
 
-from benchmarks.hard_cases import DIAGONAL, HardCase, _doc, _plane, _point, _sun, _unit
 from kernels.meshio import read_mesh
 
-__all__ = ["REV2_CASES"]
+__all__ = ["rev2_cases"]
+
+
+def _hc():
+    """benchmarks.hard_cases, whose building blocks (_doc, _plane, ...) these scenes use."""
+    from benchmarks import hard_cases
+
+    return hard_cases
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
 
 
 def _rotation(axis, angle_deg) -> np.ndarray:
@@ -45,24 +57,26 @@ def smooth_far(distance: float):
     """Smooth icospheres, squashed and turned, and a floor, ``distance`` from the origin."""
 
     def build(w, h):
-        far = distance * DIAGONAL
+        hc = _hc()
+        far = distance * hc.DIAGONAL
         squash = _rotation([1, 0.4, 0.2], 30) @ np.diag([1.3, 0.7, 1.0])
         objects = [
-            _plane(far + [0, -1, 0], [0, 1, 0], "floor"),
+            hc._plane(far + [0, -1, 0], [0, 1, 0], "floor"),
             _smooth_ico(3, "matte", _affine(squash, far + [-0.9, -0.2, 0])),
             _smooth_ico(1, "mirror", _affine(np.eye(3) * 0.7, far + [1.3, -0.3, 0.4])),
         ]
-        lights = [_point(far + [-3, 5, 4], 0.9), _sun([0.5, -1, -0.4], 0.4)]
+        lights = [hc._point(far + [-3, 5, 4], 0.9), hc._sun([0.5, -1, -0.4], 0.4)]
         cam = _far_camera(far, [0, 1.2, 5.5], [0, -0.2, 0])
-        return _doc(w, h, cam, objects, lights, shadows=True, max_depth=2)
+        return hc._doc(w, h, cam, objects, lights, shadows=True, max_depth=2)
 
     return build
 
 
 def ellipsoids(w, h):
     """Ellipsoids turned about skew axes with scales up to 1:12, mirrors among them."""
+    hc = _hc()
     rng = np.random.default_rng(11)
-    objects = [_plane([0, -1, 0], [0, 1, 0], "floor")]
+    objects = [hc._plane([0, -1, 0], [0, 1, 0], "floor")]
     for i, material in enumerate(["mirror", "blue", "red", "mirror", "matte"]):
         scale = np.diag([1.2, 0.1 + 0.25 * i, 0.6])
         m = _rotation(rng.normal(size=3), rng.uniform(10, 170)) @ scale
@@ -70,21 +84,22 @@ def ellipsoids(w, h):
         objects.append({"type": "sphere", "center": [0, 0, 0], "radius": 1.0,
                         "material": material, "transform": _affine(m, centre)})  # fmt: skip
     cam = {"position": [0.0, 1.8, 6.0], "look_at": [0.0, 0.0, 0.0], "fov_y": 45}
-    lights = [_point([-3, 5, 4], 0.9), _sun([0.5, -1, -0.4], 0.4)]
-    return _doc(w, h, cam, objects, lights, shadows=True, max_depth=3)
+    lights = [hc._point([-3, 5, 4], 0.9), hc._sun([0.5, -1, -0.4], 0.4)]
+    return hc._doc(w, h, cam, objects, lights, shadows=True, max_depth=3)
 
 
 def instances_far(distance: float):
     """Eight instances of one smooth shape and one flat one, mirrors among them, far away."""
 
     def build(w, h):
-        far = distance * DIAGONAL
+        hc = _hc()
+        far = distance * hc.DIAGONAL
         ico = trimesh.creation.icosphere(subdivisions=2)
         box = trimesh.creation.box()
         shape = {"vertices": ico.vertices.tolist(), "faces": ico.faces.tolist(),
                  "normals": ico.vertex_normals.tolist()}  # fmt: skip
         flat = {"vertices": box.vertices.tolist(), "faces": box.faces.tolist()}
-        objects = [_plane(far + [0, -1, 0], [0, 1, 0], "floor")]
+        objects = [hc._plane(far + [0, -1, 0], [0, 1, 0], "floor")]
         rng = np.random.default_rng(5)
         for i in range(8):
             m = _rotation(rng.normal(size=3), 40 * i) @ np.diag(rng.uniform(0.3, 0.6, 3))
@@ -93,9 +108,9 @@ def instances_far(distance: float):
             base = flat if i % 4 == 3 else shape
             objects.append({"type": "mesh", **base, "material": material,
                             "transform": _affine(m, t)})  # fmt: skip
-        lights = [_point(far + [-3, 5, 4], 0.9), _sun([0.5, -1, -0.4], 0.4)]
+        lights = [hc._point(far + [-3, 5, 4], 0.9), hc._sun([0.5, -1, -0.4], 0.4)]
         cam = _far_camera(far, [0, 1.5, 5.5], [0, -0.3, 0], fov=50)
-        return _doc(w, h, cam, objects, lights, shadows=True, max_depth=2)
+        return hc._doc(w, h, cam, objects, lights, shadows=True, max_depth=2)
 
     return build
 
@@ -118,16 +133,17 @@ def _obj_text(sides: int) -> str:
 
 def obj_polygons(w, h):
     """OBJ prisms read by kernels.meshio: fan-triangulated 24-gon caps, per-corner normals."""
+    hc = _hc()
     data = read_mesh(_obj_text(24).encode(), "obj")
     mesh = {"vertices": data.vertices, "faces": data.faces, "normals": data.normals}
-    objects = [_plane([0, -1, 0], [0, 1, 0], "floor")]
+    objects = [hc._plane([0, -1, 0], [0, 1, 0], "floor")]
     turns = [([1, 0, 0], 70, [-1.3, -0.1, 0], "red"), ([0.3, 1, 0.2], 40, [1.2, 0, -0.3], "mirror")]
     for axis, angle, t, material in turns:
         m = _rotation(axis, angle) @ np.diag([0.9, 0.9, 1.6])
         objects.append({"type": "mesh", **mesh, "material": material, "transform": _affine(m, t)})
     cam = {"position": [0.0, 1.6, 5.5], "look_at": [0.0, -0.1, 0.0], "fov_y": 45}
-    lights = [_point([-3, 5, 4], 0.9), _sun([0.5, -1, -0.4], 0.4)]
-    return _doc(w, h, cam, objects, lights, shadows=True, max_depth=2)
+    lights = [hc._point([-3, 5, 4], 0.9), hc._sun([0.5, -1, -0.4], 0.4)]
+    return hc._doc(w, h, cam, objects, lights, shadows=True, max_depth=2)
 
 
 def grazing_smooth(w, h):
@@ -137,6 +153,7 @@ def grazing_smooth(w, h):
     flip to Ng's side, N·L of the skimming light and mirror rays that head
     into the sheet they leave are all exercised.
     """
+    hc = _hc()
     n = 9
     xs, zs = np.meshgrid(np.linspace(-6, 6, n), np.linspace(-30, 2, n))
     verts = np.stack([xs.ravel(), np.zeros(n * n), zs.ravel()], axis=1)
@@ -152,38 +169,44 @@ def grazing_smooth(w, h):
     objects = [sheet, _smooth_ico(2, "blue", _affine(np.eye(3) * 0.6, [0.5, 0.6, -6]))]
     cam = {"position": [0.0, 0.25, 1.5], "look_at": [0.0, 0.0, -10.0], "fov_y": 30}
     sun = [0.3, -math.sin(math.radians(4)), -math.cos(math.radians(4))]
-    lights = [_sun(sun, 0.8), _point([2, 0.4, -4], 0.5)]
-    return _doc(w, h, cam, objects, lights, shadows=True, max_depth=1)
+    lights = [hc._sun(sun, 0.8), hc._point([2, 0.4, -4], 0.5)]
+    return hc._doc(w, h, cam, objects, lights, shadows=True, max_depth=1)
 
 
-REV2_CASES = [
-    HardCase(
+def rev2_cases() -> list:
+    """The Revision 2 cases, as :class:`benchmarks.hard_cases.HardCase` values."""
+    hard_case = _hc().HardCase
+    return [hard_case(*c) for c in _CASES]  # (name, title, why, build)
+
+
+_CASES = [
+    (
         "smooth mesh 1e5",
         "smooth icospheres (vertex normals), squashed and turned, 10⁵ from the origin",
         "vertices and normals transformed on the host in float64, camera-relative, before"
         " rounding; Ns interpolated in float32",
         smooth_far(1e5),
     ),
-    HardCase(
+    (
         "ellipsoids",
         "five ellipsoids under skew rotations, scales to 1:12, mirrors",
         "the ray mapped by A⁻¹ to the unit sphere: d' is not unit (a ≠ 1); the normal"
         " (A⁻¹)ᵀ u; self-exclusion of a closed surface left inwards or outwards",
         ellipsoids,
     ),
-    HardCase(
+    (
         "instances 1e5",
         "eight instances of two shapes, turned and scaled, mirrors, 10⁵ from the origin",
         "one shape under many transforms far from the origin; mirrors between instances",
         instances_far(1e5),
     ),
-    HardCase(
+    (
         "OBJ polygons",
         "OBJ prisms with 24-gon caps (fan-triangulated) and per-corner normals",
         "fan triangles of a polygon are slivers; a corner has one normal per face",
         obj_polygons,
     ),
-    HardCase(
+    (
         "grazing smooth",
         "a sheet with wavy vertex normals at 1–3°, a sun 4° above it, mirrored",
         "Ns facing away from the viewer or the light near grazing; mirror rays from Ns"
@@ -211,7 +234,7 @@ def main(argv=None) -> int:
     renderer = Renderer()
     print("| case | what | excl. | " + " | ".join(SHOWN) + " |")
     print("|---|---|---|" + "---|" * len(SHOWN))
-    for case in REV2_CASES:
+    for case in rev2_cases():
         judge = Judge.of(case_scene(case, args.width, args.height, judge=True))
         cells = []
         for variant in SHOWN:
