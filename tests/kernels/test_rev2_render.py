@@ -296,3 +296,12 @@ def test_stats_count_instances_and_ellipsoids(renderer):
     scene = parse_scene(resized(SCENES["rotated ellipsoids mirrors"], 16, 12))
     kernel = renderer.render(scene).stats["kernel"]
     assert kernel.startswith("spheres=1 planes=1 triangles=0 ellipsoids=2 lights=1"), kernel
+
+
+@pytest.mark.parametrize("case", ["instances far mirrors", "rotated ellipsoids mirrors"])
+def test_generic_kernel_matches_specialised_on_rev2(renderer, case):
+    """Features() (everything compiled in, depth/samples/shadows as arguments) agrees."""
+    scene = parse_scene(resized(SCENES[case], 48, 36))
+    special = renderer.render(scene).image
+    generic = renderer.render(scene, features=Features()).image
+    assert np.abs(special - generic).max() < 1e-5
