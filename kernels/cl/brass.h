@@ -12,6 +12,7 @@
  *                   object kinds present in the scene (an ellipsoid: a
  *                   sphere under a transform)
  *   HAS_NORMALS     1: some triangles carry vertex normals (smooth shading)
+ *   HAS_INSTANCES   1: some meshes share a shape (instances, instances.h)
  *   SHADOWS         1: cast shadow rays
  *   MAX_DEPTH       mirror bounces after the primary hit (0 ... 16)
  *   SPP_K           k, the side of the k x k sample grid (1 ... 16)
