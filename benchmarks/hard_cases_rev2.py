@@ -176,7 +176,8 @@ def grazing_smooth(w, h):
 def rev2_cases() -> list:
     """The Revision 2 cases, as :class:`benchmarks.hard_cases.HardCase` values."""
     hard_case = _hc().HardCase
-    return [hard_case(*c) for c in _CASES]  # (name, title, why, build)
+    # (name, title, why, build[, keyword fields such as naive_fails])
+    return [hard_case(*c[:4], **(c[4] if len(c) > 4 else {})) for c in _CASES]
 
 
 _CASES = [
@@ -186,6 +187,7 @@ _CASES = [
         "vertices and normals transformed on the host in float64, camera-relative, before"
         " rounding; Ns interpolated in float32",
         smooth_far(1e5),
+        {"naive_fails": {"beyond": 0.05}},
     ),
     (
         "ellipsoids",
@@ -199,6 +201,7 @@ _CASES = [
         "eight instances of two shapes, turned and scaled, mirrors, 10⁵ from the origin",
         "one shape under many transforms far from the origin; mirrors between instances",
         instances_far(1e5),
+        {"naive_fails": {"beyond": 0.005}},
     ),
     (
         "OBJ polygons",
