@@ -44,6 +44,9 @@ class Features:
     spheres: bool = True
     planes: bool = True
     triangles: bool = True
+    ellipsoids: bool = True  # spheres under a transform
+    normals: bool = True  # vertex normals on some triangles
+    instances: bool = True  # meshes sharing a shape (kernels/instancing.py)
     shadows: bool | None = None
     max_depth: int | None = None
     spp_k: int | None = None
@@ -81,6 +84,9 @@ class Features:
             "HAS_SPHERES": self.spheres,
             "HAS_PLANES": self.planes,
             "HAS_TRIANGLES": self.triangles,
+            "HAS_ELLIPSOIDS": self.ellipsoids,
+            "HAS_NORMALS": self.normals and self.triangles,
+            "HAS_INSTANCES": self.instances and self.triangles,
             "SHADOWS": self.shadows,
             "MAX_DEPTH": self.max_depth,
             "SPP_K": self.spp_k,
@@ -92,10 +98,19 @@ class Features:
         return options + abi.constant_options(self.lanes)
 
     def describe(self, n_spheres: int, n_planes: int, n_triangles: int, n_lights: int,
-                 shadows: bool, max_depth: int, spp: int) -> str:  # fmt: skip
-        """The variant string reported in a job's stats."""
+                 shadows: bool, max_depth: int, spp: int, *, n_ellipsoids: int = 0,
+                 n_instances: int = 0) -> str:  # fmt: skip
+        """The variant string reported in a job's stats.
+
+        ``n_triangles`` counts an instanced shape's triangles once per instance;
+        ellipsoids and instances are named only when the scene has them.
+        """
+        extra = "".join(
+            f"{name}={n} " for name, n in (("ellipsoids", n_ellipsoids), ("instances", n_instances))
+            if n
+        )  # fmt: skip
         return (
-            f"spheres={n_spheres} planes={n_planes} triangles={n_triangles} "
+            f"spheres={n_spheres} planes={n_planes} triangles={n_triangles} {extra}"
             f"lights={n_lights} shadows={int(shadows)} depth={max_depth} spp={spp} "
             f"{'fp64' if self.fp64 else 'fp32'}"
             f"{'' if self.robust else ' naive'}{'' if self.specialised else ' generic'}"

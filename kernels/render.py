@@ -19,6 +19,7 @@ import pyopencl as cl
 
 from kernels import abi
 from kernels.device import select_device
+from kernels.instancing import instanced_keys
 from kernels.pack import DeviceScene, Packed, device_scene, pack_scene
 from kernels.program import Features, build_program
 from kernels.scene import Mesh, Plane, Scene, Sphere, Triangle
@@ -74,10 +75,14 @@ def _pad(n: int) -> int:
 def scene_features(scene: Scene, *, robust: bool = True) -> Features:
     """The kernel variant ``scene`` needs: what it lacks is compiled out."""
     kinds = {type(o) for o in scene.objects}
+    spheres = [o for o in scene.objects if isinstance(o, Sphere)]
     return Features(
-        spheres=Sphere in kinds,
+        spheres=any(o.transform is None for o in spheres),
         planes=Plane in kinds,
         triangles=bool(kinds & {Triangle, Mesh}),
+        ellipsoids=any(o.transform is not None for o in spheres),
+        normals=any(isinstance(o, Mesh) and o.arrays.normals is not None for o in scene.objects),
+        instances=bool(instanced_keys(scene)),
         shadows=scene.render.shadows and bool(scene.lights),
         max_depth=scene.render.max_depth,
         spp_k=scene.render.grid,
@@ -130,16 +135,20 @@ class Renderer:
         feats, program, _, dev = self._prepare(scene, robust, features, ())
         cam = scene.camera
         ids = np.empty((cam.height, cam.width), dtype=np.int32)
+        inst = np.empty_like(ids)
         out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, ids.nbytes)
+        inst_out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, inst.nbytes)
         kernel = cl.Kernel(program, "primary_hits")
         bw, bh = feats.block
-        values = {**dev.arrays, "width": cam.width, "height": cam.height, "ids": out}
+        values = {**dev.arrays, "width": cam.width, "height": cam.height, "ids": out,
+                  "inst_ids": inst_out}  # fmt: skip
         # NOTE: the kernel does not own its arguments: keep them alive until it ran
         args = abi.kernel_args(abi.PRIMARY_HITS, values, self._buffer)
         kernel.set_args(*args)
         grid = (_pad(-(-cam.width // bw)), -(-cam.height // bh))
         cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE)
         cl.enqueue_copy(self.queue, ids, out)
+        cl.enqueue_copy(self.queue, inst, inst_out)
         del args
         # Map (kind, index within kind) to the document's flattened numbering
         kind, index = abi.decode_hits(ids)
@@ -147,11 +156,15 @@ class Renderer:
             abi.KINDS["KIND_SPHERE"]: dev.sphere_ids,
             abi.KINDS["KIND_PLANE"]: dev.plane_ids,
             abi.KINDS["KIND_TRIANGLE"]: dev.triangle_ids,
+            abi.KINDS["KIND_ELLIPSOID"]: dev.ellipsoid_ids,
         }
         result = np.full(ids.shape, -1, dtype=np.int32)
         for k, flat in table.items():
-            sel = (ids >= 0) & (kind == k)
+            sel = (ids >= 0) & (kind == k) & (inst < 0)
             result[sel] = flat[index[sel]]
+        # An instance's face: the instance's first id plus the face's number in its shape
+        sel = (ids >= 0) & (inst >= 0)
+        result[sel] = dev.instance_ids[inst[sel]] + dev.shape_faces[index[sel]]
         return result
 
     def _run_tiles(self, kernel, width, height, blocks, tile_rows, spp, progress, cancelled):
@@ -243,10 +256,12 @@ class Renderer:
         rays = scene.camera.width * scene.camera.height * scene.render.samples_per_pixel
         seconds = t_end - t_start
         a = dev.arrays
+        instanced = int(a["instance_info"][:, 3].sum()) if a["n_instances"] else 0
         variant = feats.describe(
-            a["n_spheres"], a["n_planes"], a["n_triangles"], len(scene.lights),
+            a["n_spheres"], a["n_planes"], a["n_triangles"] + instanced, len(scene.lights),
             scene.render.shadows and bool(scene.lights), scene.render.max_depth,
-            scene.render.samples_per_pixel,
+            scene.render.samples_per_pixel, n_ellipsoids=a["n_ellipsoids"],
+            n_instances=a["n_instances"],
         )  # fmt: skip
         return {
             "render_seconds": seconds,
