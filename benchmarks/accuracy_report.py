@@ -20,15 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.hard_cases import (
-    BEYOND_BOUND,
-    CASES,
-    LSB,
-    Judge,
-    case_scene,
-    measure,
-    render_variant,
-)
+from benchmarks.hard_cases import BEYOND_BOUND, CASES, LSB, case_scene
+from benchmarks.hard_cases_judge import Judge, measure, render_variant
 from kernels.image import write_image
 from kernels.render import Renderer
 

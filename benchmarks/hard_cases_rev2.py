@@ -20,10 +20,10 @@ __all__ = ["rev2_cases"]
 
 
 def _hc():
-    """benchmarks.hard_cases, whose building blocks (_doc, _plane, ...) these scenes use."""
-    from benchmarks import hard_cases
+    """The hard cases' building blocks (_doc, _plane, ...), which these scenes use."""
+    from benchmarks import hard_case_scenes
 
-    return hard_cases
+    return hard_case_scenes
 
 
 def _unit(v) -> np.ndarray:
@@ -175,7 +175,8 @@ def grazing_smooth(w, h):
 
 def rev2_cases() -> list:
     """The Revision 2 cases, as :class:`benchmarks.hard_cases.HardCase` values."""
-    hard_case = _hc().HardCase
+    from benchmarks.hard_cases import HardCase as hard_case
+
     # (name, title, why, build[, keyword fields such as naive_fails])
     return [hard_case(*c[:4], **(c[4] if len(c) > 4 else {})) for c in _CASES]
 
@@ -227,7 +228,8 @@ def main(argv=None) -> int:
     import argparse
 
     from benchmarks.accuracy_report import SHOWN, cell, md
-    from benchmarks.hard_cases import Judge, case_scene, measure, render_variant
+    from benchmarks.hard_cases import case_scene
+    from benchmarks.hard_cases_judge import Judge, measure, render_variant
     from kernels.render import Renderer
 
     ap = argparse.ArgumentParser(description="Revision 2 hard cases -> Markdown rows")

@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.hard_cases import CASES, LSB, Judge, case_scene, measure
+from benchmarks.hard_cases import CASES, LSB, case_scene
+from benchmarks.hard_cases_judge import Judge, measure
 from kernels.program import Features
 from kernels.reference import render_reference
 from kernels.render import Renderer

@@ -24,14 +24,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.hard_cases import (
-    BEYOND_BOUND,
-    CASES,
-    Judge,
-    case_scene,
-    measure,
-    render_variant,
-)
+from benchmarks.hard_cases import BEYOND_BOUND, CASES, case_scene
+from benchmarks.hard_cases_judge import Judge, measure, render_variant
 
 WIDTH, HEIGHT = 64, 48
 FP64_MAX = 1e-6
