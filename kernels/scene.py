@@ -32,7 +32,19 @@ from pydantic_core import PydanticCustomError
 
 from kernels.scene_errors import FieldError, PathError, SceneError, errors_of, shown
 from kernels.scene_objects import Mesh, Plane, SceneObject, Sphere, Transform, Triangle
-from kernels.scene_types import PARALLEL_EPS, RGB, Int, Model, Name, Real, Vec3, cross, norm, sub
+from kernels.scene_types import (
+    PARALLEL_EPS,
+    RGB,
+    Model,
+    Name,
+    Real,
+    Vec3,
+    cross,
+    integer,
+    norm,
+    sub,
+    whole_number,
+)
 
 __all__ = [
     "Camera",
@@ -65,8 +77,8 @@ class Camera(Model):
     look_at: Vec3
     up: Vec3 = (0.0, 1.0, 0.0)
     fov_y: Annotated[Real, Field(gt=0, lt=180)] = 45.0
-    width: Annotated[Int, Field(ge=1)]
-    height: Annotated[Int, Field(ge=1)]
+    width: integer(ge=1)
+    height: integer(ge=1)
 
     @model_validator(mode="after")
     def _check_frame(self) -> Camera:
@@ -117,9 +129,14 @@ class Material(Model):
 # Render settings and the document
 
 
+# The squares k² for k = 1 … 16: the schema lists them, as no JSON Schema keyword
+# states "a perfect square".
+_SQUARES = [k * k for k in range(1, 17)]
+
+
 class RenderSettings(Model):
-    samples_per_pixel: Annotated[Int, Field(ge=1, le=256)] = 1
-    max_depth: Annotated[Int, Field(ge=0, le=16)] = 0
+    samples_per_pixel: integer(ge=1, le=256, json_schema_extra={"enum": _SQUARES}) = 1
+    max_depth: integer(ge=0, le=16) = 0
     shadows: Annotated[bool, Strict()] = False
     precision: Literal["fp32", "fp64"] = "fp32"
 
@@ -142,9 +159,19 @@ class Output(Model):
 
 
 def _version_int(v: Any) -> Any:
-    if isinstance(v, bool) or not isinstance(v, int):
+    whole = whole_number(v)
+    if isinstance(whole, bool) or not isinstance(whole, int):
         raise PydanticCustomError("version", f"must be the integer 1, got {shown(v)}")
-    return v
+    return whole
+
+
+def _exact_names(schema: dict) -> None:
+    """State the material-name rule for every key: pydantic writes a dict's key pattern
+    as ``patternProperties``, which lets a key that does not match through unchecked,
+    while the parser refuses it."""
+    ((pattern, value),) = schema.pop("patternProperties").items()
+    schema["propertyNames"] = {**schema.get("propertyNames", {}), "pattern": pattern}
+    schema["additionalProperties"] = value
 
 
 class Scene(Model):
@@ -153,7 +180,7 @@ class Scene(Model):
     background: RGB = (0.0, 0.0, 0.0)
     ambient_light: RGB = (1.0, 1.0, 1.0)
     lights: list[Light] = []
-    materials: dict[Name, Material] = {}
+    materials: Annotated[dict[Name, Material], Field(json_schema_extra=_exact_names)] = {}
     objects: list[SceneObject]
     render: RenderSettings = RenderSettings()
     output: Output = Output()

@@ -18,12 +18,13 @@ import hashlib
 from dataclasses import dataclass
 from functools import cache
 from itertools import chain
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-from pydantic import Field, Strict, TypeAdapter, ValidationError
+from pydantic import TypeAdapter, ValidationError
 
 from kernels.scene_errors import PathError, format_loc, message_of
+from kernels.scene_types import PARALLEL_EPS, Int, Real
 
 __all__ = [
     "PARALLEL_EPS",
@@ -37,10 +38,6 @@ __all__ = [
     "vector_array",
 ]
 
-PARALLEL_EPS = 1e-12
-"""Two directions count as parallel, a triangle as degenerate, when
-|a × b| <= PARALLEL_EPS · |a| |b|."""
-
 SINGULAR_EPS = 1e-12
 """A transform's 3 × 3 part M counts as singular when
 |det M| <= SINGULAR_EPS · |m₀| |m₁| |m₂| (its rows' norms).  By Hadamard's
@@ -48,13 +45,13 @@ inequality the ratio lies in [0, 1], is 1 for any rotation or axis-aligned
 scale, whatever the scale, and falls to 0 as the rows approach a plane: a
 scale-free test of how far M is from flattening space."""
 
-_Real = Annotated[float, Strict(), Field(allow_inf_nan=False)]
-_Int = Annotated[int, Strict()]
+# Indices beyond ±2**62 are clamped to it: out of range either way, and within int64.
+_BIG_INDEX = 1 << 62
 
 
 @cache
 def _strict_rows(kind: str) -> TypeAdapter:
-    item = _Real if kind == "real" else _Int
+    item = Real if kind == "real" else Int
     return TypeAdapter(list[tuple[item, item, item]])
 
 
@@ -63,16 +60,18 @@ def _fast_rows(v: Any, kind: str) -> np.ndarray | None:
 
     Every pass runs in C (``map``, ``set``, ``np.fromiter``): no Python
     bytecode per number.  The type check refuses booleans (which numpy would
-    read as 0 and 1), strings and nested lists; a float among the faces'
-    integers sends the list to the slow path, which names it.
+    read as 0 and 1), strings and nested lists; faces that hold a float go
+    through :func:`_whole_rows`.
     """
     if type(v) is not list or not v:
         return None
     if not set(map(type, v)) <= {list, tuple} or set(map(len, v)) != {3}:
         return None
-    allowed = {float, int} if kind == "real" else {int}
-    if not set(map(type, chain.from_iterable(v))) <= allowed:
+    types = set(map(type, chain.from_iterable(v)))
+    if not types <= {float, int}:
         return None
+    if kind == "int" and float in types:
+        return _whole_rows(v)
     dtype = np.float64 if kind == "real" else np.int64
     try:
         a = np.fromiter(chain.from_iterable(v), dtype, 3 * len(v)).reshape(-1, 3)
@@ -81,6 +80,23 @@ def _fast_rows(v: Any, kind: str) -> np.ndarray | None:
     if kind == "real" and not np.isfinite(a).all():
         return None
     return a
+
+
+def _whole_rows(v: list) -> np.ndarray | None:
+    """Faces that hold floats as int64 when every float is whole (``2.0``, as
+    :data:`~kernels.scene_types.Int` takes it), else None (the slow path names the first).
+
+    Read through float64, which is exact for every index below 2**53; a larger one is
+    out of range for any mesh, and is clamped like the slow path's big integers.
+    """
+    try:
+        a = np.fromiter(chain.from_iterable(v), np.float64, 3 * len(v)).reshape(-1, 3)
+    except OverflowError:  # an int beyond float64
+        return None
+    if not (np.isfinite(a).all() and (a == np.trunc(a)).all()):
+        return None
+    big = float(_BIG_INDEX)
+    return np.clip(a, -big, big).astype(np.int64)
 
 
 def _slow_errors(v: Any, kind: str, what: str) -> PathError | None:
@@ -122,8 +138,8 @@ def _rows(v: Any, kind: str, what: str) -> np.ndarray:
     # Valid but outside numpy's fast path (ints beyond int64): clamp indices,
     # which the range check then refuses by position.
     if kind == "int":
-        big = 1 << 62
-        return np.array([[max(-big, min(big, x)) for x in row] for row in v], np.int64)
+        big = _BIG_INDEX
+        return np.array([[max(-big, min(big, int(x))) for x in row] for row in v], np.int64)
     try:
         return np.array(v, np.float64)
     except OverflowError:

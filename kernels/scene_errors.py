@@ -84,7 +84,7 @@ def format_loc(loc: tuple) -> str:
 
 
 _TYPE_MESSAGES = {
-    "int_type": "must be an integer, written without a decimal point or exponent",
+    "int_type": "must be a whole number (64 or 64.0; not 64.5, a string or a boolean)",
     "float_type": "must be a number",
     "bool_type": "must be true or false",
     "string_type": "must be a string",

@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import (
     AfterValidator,
+    ConfigDict,
     Field,
     PlainSerializer,
     PlainValidator,
@@ -129,11 +130,12 @@ class Triangle(_Optional):
         return apply_transform(self.transform, np.array(self.vertices, np.float64))
 
 
-def _array_schema(what: str, item: dict) -> WithJsonSchema:
+def _array_schema(what: str, item: dict, min_items: int) -> WithJsonSchema:
     return WithJsonSchema(
         {
             "type": "array",
             "description": what,
+            "minItems": min_items,
             "items": {"type": "array", "items": item, "minItems": 3, "maxItems": 3},
         }
     )
@@ -148,13 +150,14 @@ Vectors = Annotated[
     Any,
     PlainValidator(vector_array),
     PlainSerializer(_as_list),
-    _array_schema("a list of vec3, read into a float64 array", _NUMBER),
+    # At least 3: a mesh has 3 vertices or more, and normals one per vertex.
+    _array_schema("a list of vec3, read into a float64 array", _NUMBER, 3),
 ]
 Indices = Annotated[
     Any,
     PlainValidator(index_array),
     PlainSerializer(_as_list),
-    _array_schema("a list of faces, each 3 vertex indices (0-based)", {"type": "integer"}),
+    _array_schema("a list of faces, each 3 vertex indices (0-based)", {"type": "integer"}, 1),
 ]
 AssetId = Annotated[
     str,
@@ -162,15 +165,41 @@ AssetId = Annotated[
     Field(pattern=r"^sha256:[0-9a-f]{64}$", description="content hash of an uploaded mesh file"),
 ]
 MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb")
+# The suffix rule for the schema, in any case as the parser's check (_check_source).
+_SUFFIX_PATTERN = (
+    r"\.(" + "|".join("".join(f"[{c}{c.upper()}]" for c in s[1:]) for s in MESH_SUFFIXES) + ")$"
+)
 MeshPath = Annotated[
     str,
     Strict(),
     Field(
         max_length=255,
         pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*(/[A-Za-z0-9_][A-Za-z0-9_.\-]*)*$",
-        description="a path relative to the scene file's folder: no leading /, no .. or hidden parts",
+        description="a path relative to the scene file's folder: no leading /, no .. or "
+        f"hidden parts, ending in {', '.join(MESH_SUFFIXES)}",
+        json_schema_extra={"allOf": [{"pattern": _SUFFIX_PATTERN}]},
     ),
 ]
+
+
+def _given(name: str) -> dict:
+    return {"required": [name], "properties": {name: {"not": {"type": "null"}}}}
+
+
+def _only(source: dict, *others: dict) -> dict:
+    return {**source, "not": {"anyOf": list(others)}}
+
+
+_INLINE_PARTS = [{"required": [name]} for name in ("vertices", "faces", "normals")]
+# The parser's one-source rule (_check_source) in JSON Schema: vertices + faces (normals
+# optional), or asset, or file, where a field set to null counts as absent.
+_ONE_SOURCE = {
+    "anyOf": [
+        _only({"required": ["vertices", "faces"]}, _given("asset"), _given("file")),
+        _only(_given("asset"), *_INLINE_PARTS, _given("file")),
+        _only(_given("file"), *_INLINE_PARTS, _given("asset")),
+    ]
+}
 
 
 class Mesh(_Optional):
@@ -180,6 +209,8 @@ class Mesh(_Optional):
     or ``file``.  A file or asset mesh has no arrays until
     :func:`kernels.meshresolve.resolve_meshes` reads it (:attr:`resolved` says so).
     """
+
+    model_config = ConfigDict(json_schema_extra=_ONE_SOURCE)
 
     type: Literal["mesh"]
     vertices: Vectors = None

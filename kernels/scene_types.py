@@ -8,7 +8,9 @@ from typing import Annotated, Any
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 from pydantic_core import PydanticCustomError
 
-from kernels.scene_arrays import PARALLEL_EPS
+PARALLEL_EPS = 1e-12
+"""Two directions count as parallel, a triangle as degenerate, when
+|a × b| <= PARALLEL_EPS · |a| |b|."""
 
 # ---------------------------------------------------------------------------
 # Scalar and vector types
@@ -16,8 +18,31 @@ from kernels.scene_arrays import PARALLEL_EPS
 Real = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 """A finite JSON number (ints accepted, strings and booleans refused)."""
 
-Int = Annotated[int, Strict()]
-"""A JSON integer: ``1.0``, ``1.5``, ``"2"`` and ``true`` are all refused."""
+
+def whole_number(v: Any) -> Any:
+    """An integral float (``64.0``, ``6.4e1``) as its int, anything else unchanged.
+
+    JSON has one number type and JSON Schema's ``integer`` is any number whose
+    fractional part is zero, so a writer that prints ``64.0`` means 64. What is left
+    unchanged (``64.5``, ``true``, ``"64"``, NaN, Infinity) the strict int check refuses.
+    """
+    if isinstance(v, float) and v.is_integer():  # is_integer() is False for NaN and ±inf
+        return int(v)
+    return v
+
+
+def integer(**bounds: Any) -> Any:
+    """A whole JSON number within ``bounds`` (pydantic ``Field`` arguments: ``ge=1``):
+    ``64`` and ``64.0`` are 64; ``1.5``, ``"2"`` and ``true`` are refused.
+
+    The bounds sit inside the conversion: put outside it (``Annotated[Int, Field(ge=1)]``)
+    they still validate, but the JSON schema shows them as ``ge`` instead of ``minimum``.
+    """
+    return Annotated[int, Strict(), Field(**bounds), BeforeValidator(whole_number)]
+
+
+Int = integer()
+"""A whole JSON number, unbounded (see :func:`integer`)."""
 
 
 def exactly(n: int, what: str):
@@ -69,11 +94,6 @@ def sub(a, b) -> tuple[float, float, float]:
 
 def cross(a, b) -> tuple[float, float, float]:
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-# Relative tolerance below which two directions count as parallel and a
-# triangle as degenerate (|a x b| <= _PARALLEL_EPS * |a| |b|).
-_PARALLEL_EPS = PARALLEL_EPS
 
 
 class Model(BaseModel):

@@ -28,6 +28,7 @@ from kernels.scene import (
     presets,
     scene_json_schema,
 )
+from tests.kernels.schema_check import verdicts
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = sorted((ROOT / "examples").glob("*.json"))
@@ -110,7 +111,8 @@ BAD = [
     ("version 0", doc(version=0), "version", ["must be 1"]),
     ("version missing", doc(version=...), "version", ["required"]),
     ("version string", doc(version="1"), "version", ["integer 1"]),
-    ("version float", doc(version=1.0), "version", ["integer 1"]),
+    ("version 1.5", doc(version=1.5), "version", ["integer 1", "1.5"]),
+    ("version 2.0", doc(version=2.0), "version", ["must be 1"]),
     ("version bool", doc(version=True), "version", ["integer 1"]),
     # camera
     ("camera missing", doc(camera=...), "camera", ["required"]),
@@ -129,11 +131,14 @@ BAD = [
     ("fov_y bool", doc(**{"camera.fov_y": True}), "camera.fov_y", ["number"]),
     ("width 0", doc(**{"camera.width": 0}), "camera.width", ["≥ 1"]),
     ("height -1", doc(**{"camera.height": -1}), "camera.height", ["≥ 1"]),
-    ("width 1.5", doc(**{"camera.width": 1.5}), "camera.width", ["integer", "1.5"]),
-    ("width 64.0", doc(**{"camera.width": 64.0}), "camera.width", ["integer", "64.0"]),
-    ("width '2'", doc(**{"camera.width": "2"}), "camera.width", ["integer", '"2"']),
-    ("width true", doc(**{"camera.width": True}), "camera.width", ["integer", "true"]),
-    ("height null", doc(**{"camera.height": None}), "camera.height", ["integer", "null"]),
+    ("width 1.5", doc(**{"camera.width": 1.5}), "camera.width", ["whole number", "1.5"]),
+    ("width 64.5", doc(**{"camera.width": 64.5}), "camera.width", ["whole number", "64.5"]),
+    ("width 0.0", doc(**{"camera.width": 0.0}), "camera.width", ["≥ 1"]),
+    ("width '2'", doc(**{"camera.width": "2"}), "camera.width", ["whole number", '"2"']),
+    ("width true", doc(**{"camera.width": True}), "camera.width", ["whole number", "true"]),
+    ("width nan", doc(**{"camera.width": math.nan}), "camera.width", ["whole number", "NaN"]),
+    ("width inf", doc(**{"camera.width": math.inf}), "camera.width", ["whole number", "Infinity"]),
+    ("height null", doc(**{"camera.height": None}), "camera.height", ["whole number", "null"]),
     ("width missing", doc(**{"camera.width": ...}), "camera.width", ["required"]),
     # non-finite numbers given as Python floats (the JSON text cases are below)
     ("fov_y nan", doc(**{"camera.fov_y": math.nan}), "camera.fov_y", ["finite"]),
@@ -201,7 +206,8 @@ BAD = [
     ("triangle vertex short", doc(**{"objects.2.vertices": [[0, 0, 0], [1, 0], [0, 1, 0]]}), "objects[2].vertices[1]", ["list of 3 numbers"]),
     ("mesh index out of range", doc(**{"objects.3.faces": [[0, 1, 4]]}), "objects[3].faces[0][2]", ["out of range", "4"]),
     ("mesh index negative", doc(**{"objects.3.faces": [[0, 1, 2], [-1, 1, 2]]}), "objects[3].faces[1][0]", ["out of range", "-1"]),
-    ("mesh index float", doc(**{"objects.3.faces": [[0, 1, 2.0]]}), "objects[3].faces[0][2]", ["integer"]),
+    ("mesh index 2.5", doc(**{"objects.3.faces": [[0, 1, 2.5]]}), "objects[3].faces[0][2]", ["whole number", "2.5"]),
+    ("mesh index 4.0", doc(**{"objects.3.faces": [[0, 1, 2.0], [0, 1, 4.0]]}), "objects[3].faces[1][2]", ["out of range", "4"]),
     ("mesh face 2 indices", doc(**{"objects.3.faces": [[0, 1]]}), "objects[3].faces[0]", ["list of 3 vertex indices"]),
     ("mesh no faces", doc(**{"objects.3.faces": []}), "objects[3].faces", ["at least 1"]),
     ("mesh 2 vertices", doc(**{"objects.3.vertices": [[0, 0, 0], [1, 0, 0]], "objects.3.faces": [[0, 1, 1]]}), "objects[3].vertices", ["at least 3"]),
@@ -213,10 +219,12 @@ BAD = [
     ("spp 0", doc(**{"render.samples_per_pixel": 0}), "render.samples_per_pixel", ["≥ 1"]),
     ("spp 257", doc(**{"render.samples_per_pixel": 257}), "render.samples_per_pixel", ["≤ 256"]),
     ("spp 289", doc(**{"render.samples_per_pixel": 289}), "render.samples_per_pixel", ["≤ 256"]),
-    ("spp 4.0", doc(**{"render.samples_per_pixel": 4.0}), "render.samples_per_pixel", ["integer"]),
+    ("spp 2.0", doc(**{"render.samples_per_pixel": 2.0}), "render.samples_per_pixel", ["perfect square", "2"]),
+    ("spp 4.5", doc(**{"render.samples_per_pixel": 4.5}), "render.samples_per_pixel", ["whole number"]),
     ("max_depth 17", doc(**{"render.max_depth": 17}), "render.max_depth", ["≤ 16"]),
     ("max_depth -1", doc(**{"render.max_depth": -1}), "render.max_depth", ["≥ 0"]),
-    ("max_depth 1.5", doc(**{"render.max_depth": 1.5}), "render.max_depth", ["integer"]),
+    ("max_depth 1.5", doc(**{"render.max_depth": 1.5}), "render.max_depth", ["whole number"]),
+    ("max_depth 17.0", doc(**{"render.max_depth": 17.0}), "render.max_depth", ["≤ 16"]),
     ("shadows 1", doc(**{"render.shadows": 1}), "render.shadows", ["true or false"]),
     ("shadows 'true'", doc(**{"render.shadows": "true"}), "render.shadows", ["true or false"]),
     ("shadows null", doc(**{"render.shadows": None}), "render.shadows", ["true or false"]),
@@ -838,7 +846,7 @@ SCALE2 = [[2, 0, 0, 1], [0, 2, 0, 2], [0, 0, 2, 3]]
         ({"objects.3.vertices": [[0, 0, 0], [1, 0, 1e999], [0, 1, 0], [0, 0, 1]]}, "objects[3].vertices[1][2]", ["finite"]),
         ({"objects.3.vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, [1]]]}, "objects[3].vertices[3][2]", ["number"]),
         ({"objects.3.vertices": "abc"}, "objects[3].vertices", ["list"]),
-        ({"objects.3.faces": [[0, 1, True]]}, "objects[3].faces[0][2]", ["integer"]),
+        ({"objects.3.faces": [[0, 1, True]]}, "objects[3].faces[0][2]", ["whole number"]),
         ({"objects.3.faces": [[0, 1, 2], [0, 1, 10**30]]}, "objects[3].faces[1][2]", ["out of range"]),
         ({"objects.3.normals": [[0, 0, 1]] * 3}, "objects[3].normals", ["3 vectors", "one per vertex (4)"]),
         ({"objects.3.normals": [[0, 0, 1]] * 3 + [[0, 0, 0]]}, "objects[3].normals[3]", ["non-zero"]),
@@ -1008,3 +1016,93 @@ def test_large_inline_mesh_validates_without_a_per_face_python_loop():
     kept = scene.objects[3].triangle_array()
     assert 0 < len(kept) <= 2 * n
     assert elapsed < 2.0, elapsed  # generous: the machine is shared
+
+
+# ---------------------------------------------------------------------------
+# The schema and the parser agree (each case a disagreement the API fuzz test found)
+
+
+def _agree(data) -> bool:
+    """Assert that the JSON schema and parse_scene agree on ``data``; their verdict."""
+    valid, errors = verdicts(data)
+    assert valid == (not errors), f"schema says {valid}, parser: {errors or 'valid'}"
+    return valid
+
+
+WHOLE = {
+    "version": 1.0,
+    "camera.width": 64.0,
+    "camera.height": 4.8e1,
+    "render.samples_per_pixel": 4.0,
+    "render.max_depth": 2.0,
+    "objects.3.faces": [[0.0, 1, 2], [0, 1.0, 3.0]],
+}
+
+
+def test_whole_floats_are_read_as_integers():
+    as_ints = parse_scene(doc(**{k: v if k == "objects.3.faces" else int(v) for k, v in WHOLE.items()}))  # fmt: skip
+    scene = parse_scene(json.dumps(doc(**WHOLE)))
+    assert scene.model_dump() == as_ints.model_dump()
+    assert type(scene.camera.width) is int and scene.camera.height == 48
+    assert scene.render.grid == 2 and type(scene.render.max_depth) is int
+    assert scene.objects[3].faces.dtype == np.int64
+    assert scene.objects[3].faces.tolist() == [[0, 1, 2], [0, 1, 3]]
+    assert scene.objects[3].shape_key == as_ints.objects[3].shape_key
+    assert _agree(doc(**WHOLE))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{k: v} for k, v in WHOLE.items()]
+    + [{"camera.width": 64.5}, {"camera.width": True}, {"render.max_depth": 2.5}, {"version": 1.5}]
+    + [{"objects.3.faces": [[0, 1, 2.5]]}, {"objects.3.faces": [[0, 1, True]]}],
+)
+def test_schema_and_parser_agree_on_integers(changes):
+    _agree(doc(**changes))
+
+
+def test_schema_and_parser_agree_on_samples_per_pixel():
+    for n in range(0, 260):
+        assert _agree(doc(**{"render.samples_per_pixel": n})) == (math.isqrt(n) ** 2 == n > 0), n
+
+
+@pytest.mark.parametrize("name", ["ç", "bad name", "", "m" * 65, "a/b", "x\n", "floor", "a.B-9_z"])
+def test_schema_and_parser_agree_on_material_names(name):
+    assert _agree(doc(materials={"floor": MATERIAL, name: MATERIAL})) == (
+        name in ("floor", "a.B-9_z")
+    )
+
+
+_TRI = {"vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, 1, 2]]}
+
+
+@pytest.mark.parametrize(
+    "mesh, ok",
+    [
+        (_TRI, True),
+        ({**_TRI, "normals": [[0, 0, 1]] * 3}, True),
+        ({**_TRI, "asset": None, "file": None, "transform": None}, True),
+        ({"asset": ASSET}, True),
+        ({"asset": ASSET, "file": None}, True),
+        ({"file": "m/a.PLY"}, True),
+        ({"file": "a.glb", "asset": None}, True),
+        ({}, False),
+        ({"vertices": _TRI["vertices"]}, False),
+        ({"faces": _TRI["faces"]}, False),
+        ({**_TRI, "asset": ASSET}, False),
+        ({"vertices": _TRI["vertices"], "asset": ASSET}, False),
+        ({"faces": _TRI["faces"], "file": "a.obj"}, False),
+        ({"asset": ASSET, "file": "a.obj"}, False),
+        ({"asset": ASSET, "normals": [[0, 0, 1]] * 3}, False),
+        ({"file": "a.stl"}, False),
+        ({"file": "a.ply.txt"}, False),
+        ({"file": "ply"}, False),
+        ({"vertices": [], "faces": [[0, 1, 2]]}, False),
+        ({"vertices": _TRI["vertices"][:2], "faces": [[0, 1, 1]]}, False),
+        ({**_TRI, "faces": []}, False),
+        ({**_TRI, "normals": []}, False),
+        ({"asset": None}, False),
+    ],
+)
+def test_schema_and_parser_agree_on_mesh_sources(mesh, ok):
+    assert _agree(doc(**{"objects.3": {"type": "mesh", "material": "jade", **mesh}})) == ok

@@ -3,6 +3,8 @@ scene or a list of named field errors, never a crash.
 
 * ``parse_scene`` on any JSON value (and on perturbed valid scenes) returns a ``Scene``
   or raises ``SceneError`` with at least one error; nothing else escapes.
+* The JSON schema agrees: what the parser takes the schema takes, and what the schema
+  takes the parser refuses only for rules a schema cannot state.
 * Through the real app (FastAPI's TestClient on ``create_app``, a SQLite file in a temp
   directory, no workers): ``POST /v1/jobs`` answers 202, or a 4xx problem+json whose
   ``status`` is the answer's; never 5xx.
@@ -16,11 +18,12 @@ import copy
 import json
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from kernels.scene import Scene, SceneError, parse_scene
 from tests.conftest import EXAMPLES
+from tests.kernels.schema_check import schema_only_errors, verdicts
 
 VALID = [json.loads(p.read_text()) for p in sorted(EXAMPLES.glob("*.json"))]
 EXAMPLES_RUN = 300
@@ -123,6 +126,23 @@ def test_parse_scene_returns_a_scene_or_named_errors(doc):
 @given(doc=ANY_DOCUMENT)
 def test_parse_scene_of_the_json_text_returns_a_scene_or_named_errors(doc):
     _check_parse(json.dumps(doc).encode())
+
+
+@PROPERTY
+@given(doc=ANY_DOCUMENT)
+def test_the_json_schema_and_the_parser_agree(doc):
+    """A scene the parser takes is valid by the schema; one the schema takes is refused
+    only for rules no JSON Schema states (``brass schema`` and the API's document)."""
+    try:
+        json.dumps(doc, allow_nan=False)
+    except ValueError:
+        assume(False)  # NaN and Infinity are not JSON: the body is refused before either
+    valid, errors = verdicts(doc)
+    event("schema-valid" if valid else "schema-invalid")
+    if not errors:
+        assert valid, "the parser accepted a document the schema refuses"
+    elif valid:
+        assert not schema_only_errors(errors), errors
 
 
 @pytest.fixture(scope="module")
