@@ -12,6 +12,7 @@ from pathlib import Path
 
 __all__ = [
     "FORMATS",
+    "FORMAT_NAMES",
     "QUANTIZATION_MODES",
     "ImageFormat",
     "check_quantization",
@@ -48,6 +49,9 @@ _EXTENSIONS = {
 }
 
 _ALIASES = {"jpeg": "jpg", "tif": "tiff", "openexr": "exr"}
+
+FORMAT_NAMES = (*FORMATS, *_ALIASES)
+"""Every name :func:`normalize_format` accepts, in lower case and without leading dots."""
 
 _SUPPORTED_TEXT = ", ".join(_EXTENSIONS)
 

@@ -1,5 +1,6 @@
 """The ASGI middleware between uvicorn and the routes: which Host names are served,
-who may read the operational endpoints, how long a body may take, HEAD, and 500s.
+who may read the operational endpoints, which query parameters a route takes, how long
+a body may take, HEAD, and 500s.
 
 Each is a plain ASGI middleware (not ``BaseHTTPMiddleware``, which buffers and
 copies every request). :func:`install` adds them to an app in their order.
@@ -11,12 +12,16 @@ import asyncio
 import contextlib
 import json
 import logging
+import re
 import socket
 import urllib.parse
+from dataclasses import dataclass
 
-from starlette.datastructures import Headers
+from starlette.datastructures import Headers, QueryParams
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from kernels.scene_errors import FieldError
 from service.api.deps import token_matches
 from service.problems import Problem, problem_response
 from service.settings import Settings, is_loopback
@@ -174,6 +179,71 @@ def _status_only(send: Send) -> Send:
     return send_status
 
 
+@dataclass(frozen=True)
+class _Operation:
+    """One operation of the OpenAPI document: what KnownQuery compares a request with."""
+
+    method: str
+    template: str
+    regex: re.Pattern
+    query: frozenset[str]
+    secured: bool
+
+
+def _operations(doc: dict) -> list[_Operation]:
+    out = []
+    for template, operations in doc.get("paths", {}).items():
+        regex = compile_path(template)[0]
+        for method, op in operations.items():
+            names = {p["name"] for p in op.get("parameters", []) if p.get("in") == "query"}
+            secured = bool(op.get("security", doc.get("security")))
+            out.append(_Operation(method.upper(), template, regex, frozenset(names), secured))
+    return out
+
+
+class KnownQuery:
+    """Refuse (422) a query parameter the operation does not declare in the app's
+    OpenAPI document: a misspelt ``?stauts=failed`` would otherwise be ignored and list
+    every job. An operation that needs the token is left to refuse a request without
+    it (401) first. Paths and methods the document does not list pass (404, 405)."""
+
+    def __init__(self, app: ASGIApp, settings: Settings):
+        self.app = app
+        self.settings = settings
+        self.operations: list[_Operation] | None = None
+
+    def _operation(self, scope: Scope) -> _Operation | None:
+        if self.operations is None:  # the document is complete only once routes are in
+            self.operations = _operations(scope["app"].openapi())
+        for op in self.operations:
+            if op.method == scope["method"] and op.regex.match(scope["path"]):
+                return op
+        return None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not scope.get("query_string"):
+            return await self.app(scope, receive, send)
+        op = self._operation(scope)
+        names = dict.fromkeys(QueryParams(scope["query_string"]))
+        unknown = [n for n in names if op is not None and n not in op.query]
+        authorization = Headers(scope=scope).get("authorization")
+        if not unknown or (op.secured and not token_matches(self.settings, authorization)):
+            return await self.app(scope, receive, send)
+        where = f"{op.method} {op.template}"
+        takes = ", ".join(sorted(op.query)) or "no query parameters"
+        problem = Problem(
+            422,
+            f"unknown query parameter {', '.join(map(repr, unknown))}: {where} takes {takes}",
+            type="invalid-request",
+            title="Invalid request parameters",
+            errors=[
+                FieldError(f"query.{n}", f"is not a parameter of {where}; it takes {takes}")
+                for n in unknown
+            ],
+        )
+        await problem_response(problem, scope["path"])(scope, receive, send)
+
+
 class BodyDeadline:
     """Refuse (408, connection closed) a request whose body has not fully arrived
     ``seconds`` after the request started: a client trickling its body would
@@ -240,10 +310,12 @@ class InternalErrors:
 
 
 def install(app, settings: Settings) -> None:
-    """Add the middleware to ``app``, outermost first: Host, HEAD, ops, body deadline,
-    internal errors (Starlette's ``add_middleware`` puts each one outside the last)."""
+    """Add the middleware to ``app``, outermost first: Host, HEAD, ops, known query
+    parameters, body deadline, internal errors (Starlette's ``add_middleware`` puts each
+    one outside the last)."""
     app.add_middleware(InternalErrors)
     app.add_middleware(BodyDeadline, seconds=settings.body_timeout_seconds)
+    app.add_middleware(KnownQuery, settings=settings)
     app.add_middleware(OpsGuard, settings=settings)
     app.add_middleware(HeadAsGet)
     app.add_middleware(HostGuard, hosts=allowed_hosts(settings))

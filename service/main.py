@@ -21,7 +21,7 @@ from service.api.deps import AuthDep
 from service.api.routes import health, jobs, metrics, workers
 from service.metrics import RenderTotals
 from service.problems import install_handlers
-from service.schemas import ProblemOut
+from service.schemas import ProblemOut, problem_responses
 from service.settings import Settings
 
 __all__ = ["create_app"]
@@ -67,8 +67,23 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             await task
 
 
+def _answers(doc: dict, token: bool) -> None:
+    """Every operation may answer 422 (guards.KnownQuery refuses a query parameter it
+    does not declare); without a token nothing asks for one: no bearer scheme, no 401."""
+    if not token:
+        doc.get("components", {}).pop("securitySchemes", None)
+    for operations in doc["paths"].values():
+        for operation in operations.values():
+            responses = operation.setdefault("responses", {})
+            responses.setdefault("422", problem_responses(422)[422])
+            if not token:
+                operation.pop("security", None)
+                responses.pop("401", None)
+
+
 def _openapi(app: FastAPI):
-    """FastAPI's document plus the scene document's schema and the problem shape."""
+    """FastAPI's document plus the scene document's schema and the problem shape; the
+    bearer token only where the server has one."""
 
     def build() -> dict:
         if app.openapi_schema:
@@ -81,6 +96,7 @@ def _openapi(app: FastAPI):
             schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
             schemas.update(schema.pop("$defs", {}))
             schemas[name] = schema
+        _answers(doc, token=app.state.settings.token_value is not None)
         app.openapi_schema = doc
         return doc
 

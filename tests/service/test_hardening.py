@@ -261,6 +261,93 @@ def test_image_format_aliases_and_refusal(api):
     assert_problem(api.get("/v1/jobs/nope/image", params={"format": "gif"}), 422)
 
 
+# --- what the OpenAPI document says, the server does (found by tests/service/test_fuzz_api.py)
+
+
+@pytest.mark.parametrize(
+    "url, name, takes",
+    [
+        ("/v1/jobs?stauts=failed", "stauts", "cursor, limit, status"),
+        ("/v1/workers?foo=1&limit=3", "foo", "limit, state"),
+        ("/v1/jobs/x/image?format=png&size=2", "size", "format"),
+        ("/v1/jobs?=1", "", "cursor, limit, status"),
+        ("/healthz?verbose", "verbose", "no query parameters"),
+        ("/metrics?x=1", "x", "no query parameters"),
+    ],
+)
+def test_unknown_query_parameters_are_refused(api, url, name, takes):
+    for r in (api.get(url), api.head(url)):
+        assert r.status_code == 422, url
+    body = assert_problem(api.get(url), 422, "invalid-request", repr(name), takes)
+    assert (
+        body["errors"] == [{"path": f"query.{name}", "message": body["errors"][0]["message"]}]
+        and takes in body["errors"][0]["message"]
+    )
+
+
+def test_unknown_query_parameter_without_the_token_is_401(make_api):
+    api = make_api(token=STRONG)
+    assert_problem(api.get("/v1/jobs?stauts=failed"), 401)
+    ok = {"Authorization": f"Bearer {STRONG}"}
+    assert_problem(api.get("/v1/jobs?stauts=failed", headers=ok), 422, "stauts")
+
+
+def _operations(doc: dict):
+    for path, operations in doc["paths"].items():
+        for method, op in operations.items():
+            yield path, method, op
+
+
+def test_every_declared_query_parameter_is_accepted(api):
+    """The check compares with the document: each parameter it lists passes it."""
+    job = submit(api).json()["id"]
+    doc = api.get("/openapi.json").json()
+    values = {"status": "queued", "limit": "5", "cursor": "x", "format": "png"}
+    values |= {"state": "active", "priority": "1"}
+    for path, method, op in _operations(doc):
+        query = {p["name"]: values[p["name"]] for p in op.get("parameters", []) if p["in"] == "query"}  # fmt: skip
+        r = api.request(method, path.replace("{job_id}", job), params=query, headers=JSON)
+        assert "unknown query parameter" not in r.text, (method, path, r.text)
+        assert str(r.status_code) in op["responses"] or r.status_code < 300, (method, path)
+
+
+def test_openapi_asks_for_a_token_only_when_the_server_has_one(make_api):
+    for token in (None, STRONG):
+        doc = make_api(token=token).get("/openapi.json").json()
+        ops = list(_operations(doc))
+        secured = {f"{m} {p}" for p, m, op in ops if op.get("security")}
+        with_401 = {f"{m} {p}" for p, m, op in ops if "401" in op["responses"]}
+        if token is None:
+            assert not secured and not with_401
+            assert "securitySchemes" not in doc.get("components", {})
+        else:
+            v1 = {f"{m} {p}" for p, m, op in ops if p.startswith("/v1/")}
+            assert secured == v1 == with_401 and len(v1) == 6
+            assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+        assert all("422" in op["responses"] for _, _, op in ops)  # unknown parameters
+
+
+def test_openapi_patterns_agree_with_the_server(api):
+    """The image format pattern is what normalize_format accepts; a job id matches."""
+    import re
+
+    from kernels.formats import normalize_format
+
+    doc = api.get("/openapi.json").json()
+    params = {p["name"]: p["schema"] for p in doc["paths"]["/v1/jobs/{job_id}/image"]["get"]["parameters"]}  # fmt: skip
+    fmt = re.compile(params["format"]["pattern"].removesuffix("$") + r"\Z")
+    for name in ("png", "PNG", ".exr", "..tif", "Jpeg", "openexr", "OpenEXR", "bmp", "", "png.",
+                 "p ng", "tiff\n", "ﬁ", "İ", "gif", ".", "jpg2"):  # fmt: skip
+        try:
+            normalize_format(name)
+            accepted = True
+        except ValueError:
+            accepted = False
+        assert bool(fmt.match(name)) == accepted, name
+    job_id = re.compile(params["job_id"]["pattern"])
+    assert job_id.match(submit(api).json()["id"])
+
+
 def test_unexpected_error_is_a_problem(make_api):
     api = make_api()
 

@@ -20,7 +20,7 @@ from jobs.models import (
     JobStatus,
     QueueFull,
 )
-from kernels.formats import FORMATS, normalize_format
+from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api.deps import ImagesDep, SettingsDep, StoreDep
 from service.problems import Problem, scrub_paths
@@ -30,8 +30,21 @@ __all__ = ["read_body", "router"]
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
-JobId = Annotated[str, Path(description="the job's id")]
+# Ids are uuid4 hex (jobs.queue). The pattern is for the document only: any other id
+# is answered 404 like an unknown one, not 422.
+JobId = Annotated[
+    str,
+    Path(
+        description="the job's id: 32 lowercase hex digits, as POST /v1/jobs returns",
+        json_schema_extra={"pattern": "^[0-9a-f]{32}$"},
+    ),
+]
 MAX_PRIORITY = 1_000_000
+# What normalize_format accepts (any case, leading dots), for the OpenAPI document;
+# normalize_format stays the check, so that a refusal names the formats.
+FORMAT_PATTERN = (
+    r"^\.*(" + "|".join("".join(f"[{c}{c.upper()}]" for c in name) for name in FORMAT_NAMES) + ")$"
+)
 
 _SCENE_BODY = {
     "requestBody": {
@@ -269,6 +282,7 @@ def get_image(
             "demand; default: the scene's output.format",
             examples=["png"],
             max_length=16,
+            json_schema_extra={"pattern": FORMAT_PATTERN},
         ),
     ] = None,
 ):
