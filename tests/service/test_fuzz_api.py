@@ -25,6 +25,8 @@ from schemathesis.checks import CHECKS, load_all_checks
 from schemathesis.config import SchemathesisConfig
 from schemathesis.core.failures import Failure, FailureGroup
 
+from tests.kernels.schema_check import SCHEMA_SILENT_RULES
+
 # Cases per operation and generation mode; with about ten operations and both modes
 # that is well over the 1000 cases the suite promises per server (asserted below).
 CASES_PER_MODE = 100
@@ -38,22 +40,17 @@ FUZZ_ENV = {
     "BRASS_MAX_QUEUE": "100000",
 }
 # A schema-valid scene may still be refused with a 422 that names the field, for a rule
-# no JSON Schema states: look_at differs from position, up is not parallel to the view,
-# a triangle has an area, a direction is non-zero, an index or a material name points
-# at something the scene has, the size limits above.
-# positive_data_acceptance lets a 422 through on POST /v1/jobs only, and the test then
-# checks each of its errors is one of those rules (anything else is the schema and the
-# parser disagreeing); the 422 is still checked as the documented problem+json.
+# no JSON Schema states (SCHEMA_SILENT_RULES: look_at differs from position, a triangle
+# has an area, a transform is invertible, an index points at a vertex, the size limits
+# above, ...). positive_data_acceptance lets a 422 through on POST /v1/jobs only, and the
+# test then checks each of its errors is one of those rules (anything else is the schema
+# and the parser disagreeing); the 422 is still checked as the documented problem+json.
 CONFIG = """
 [[operations]]
 include-method = "POST"
 include-path = "/v1/jobs"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "409", "413", "422", "429"]
 """
-SEMANTIC_RULES = re.compile(
-    r"must differ from camera\.position|must not be parallel|triangle is degenerate"
-    r"|must be non-zero|is out of range|unknown material|exceeds? the limit"
-)
 METHODS = {"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"}
 
 
@@ -97,7 +94,7 @@ def _fuzz_operation(operation, mode, base_url, headers, checks, counts, failures
             if mode is GenerationMode.POSITIVE and operation.label == "POST /v1/jobs":
                 counts[f"valid submission answered {response.status_code}"] += 1
                 for error in response.json().get("errors", []) if response.status_code == 422 else []:  # fmt: skip
-                    if not SEMANTIC_RULES.search(error["message"]):
+                    if not SCHEMA_SILENT_RULES.search(error["message"]):
                         where = re.sub(r"\[\d+\]", "[i]", error["path"])
                         if where.startswith("materials."):  # names are free text, dots too
                             where = "materials.*"
