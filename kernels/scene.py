@@ -169,9 +169,9 @@ def _exact_names(schema: dict) -> None:
     """State the material-name rule for every key: pydantic writes a dict's key pattern
     as ``patternProperties``, which lets a key that does not match through unchecked,
     while the parser refuses it."""
-    ((pattern, value),) = schema.pop("patternProperties").items()
-    schema["propertyNames"] = {**schema.get("propertyNames", {}), "pattern": pattern}
-    schema["additionalProperties"] = value
+    for pattern, value in schema.pop("patternProperties", {}).items():  # the one key rule
+        schema["propertyNames"] = {**schema.get("propertyNames", {}), "pattern": pattern}
+        schema["additionalProperties"] = value
 
 
 class Scene(Model):
