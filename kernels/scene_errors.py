@@ -120,6 +120,15 @@ _UNION_TAGS = {
 }
 
 
+# pydantic's bound errors: the context key of the bound, and how a person writes it.
+_BOUNDS = {
+    "greater_than": ("gt", ">"),
+    "greater_than_equal": ("ge", "≥"),
+    "less_than": ("lt", "<"),
+    "less_than_equal": ("le", "≤"),
+}
+
+
 def message_of(err: dict) -> str:
     kind, ctx = err["type"], err.get("ctx") or {}
     if kind in _TYPE_MESSAGES:
@@ -128,14 +137,9 @@ def message_of(err: dict) -> str:
         return "is required"
     if kind == "extra_forbidden":
         return "is not a field of the scene document (unknown fields are refused)"
-    if kind == "greater_than":
-        return f"must be > {ctx['gt']:g}"
-    if kind == "greater_than_equal":
-        return f"must be ≥ {ctx['ge']:g}"
-    if kind == "less_than":
-        return f"must be < {ctx['lt']:g}"
-    if kind == "less_than_equal":
-        return f"must be ≤ {ctx['le']:g}"
+    if kind in _BOUNDS:
+        key, sign = _BOUNDS[kind]
+        return f"must be {sign} {ctx[key]:g}"
     if kind == "literal_error":
         return f"must be {ctx.get('expected')}"
     if kind in ("union_tag_invalid", "union_tag_not_found"):
@@ -149,10 +153,9 @@ def message_of(err: dict) -> str:
         return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
     if kind in ("string_too_short", "string_too_long"):
         return "a material name is 1 to 64 characters from A-Z a-z 0-9 _ . -"
-    if kind == "too_short":
-        return f"must have at least {ctx.get('min_length')} items"
-    if kind == "too_long":
-        return f"must have at most {ctx.get('max_length')} items"
+    if kind in ("too_short", "too_long"):
+        most, key = ("least", "min_length") if kind == "too_short" else ("most", "max_length")
+        return f"must have at {most} {ctx.get(key)} items"
     if kind == "value_error":
         return str(ctx.get("error", err["msg"]))
     return err["msg"]
