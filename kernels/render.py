@@ -185,8 +185,13 @@ class Renderer:
             n = min(rows, height - row0)
             grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
             t0 = time.perf_counter()
-            cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE, offset)
-            self.queue.finish()  # pyopencl releases the GIL while it waits
+            try:
+                cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE, offset)
+            finally:
+                # Wait even when an exception (Ctrl-C) arrives between the launch and
+                # here: the kernel writes into the image, which the unwinding frees.
+                # pyopencl releases the GIL while it waits.
+                self.queue.finish()
             took = time.perf_counter() - t0
             row0 += n
             done = row0 / height
