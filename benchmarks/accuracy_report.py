@@ -205,7 +205,7 @@ def result_lines(rows, fails) -> list[str]:
         "packing, identity exclusion, hit points snapped onto planes and triangles, a "
         "16-ulp offset, the sin² form of a sharp highlight); *fast-math fp32* is robust with "
         "`-cl-fast-relaxed-math`; *plain fp32* is the one-pixel brute-force kernel "
-        "(`kernels/cl/render.cl`), robust.",
+        "(the LANES = 1, no-BVH build of `kernels/cl/trace.cl`), robust.",
         "",
     ]
     if fails:
