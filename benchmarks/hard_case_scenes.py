@@ -69,22 +69,21 @@ def _plane(p, n, m):
     }
 
 
-def _point(p, intensity=1.0, color=(1, 1, 1)):
+def _light(kind: str, where: str, v, intensity, color) -> dict:
     return {
-        "type": "point",
-        "position": [float(x) for x in p],
+        "type": kind,
+        where: [float(x) for x in v],
         "color": list(color),
         "intensity": intensity,
     }
+
+
+def _point(p, intensity=1.0, color=(1, 1, 1)):
+    return _light("point", "position", p, intensity, color)
 
 
 def _sun(d, intensity=0.7, color=(1.0, 0.95, 0.9)):
-    return {
-        "type": "directional",
-        "direction": [float(x) for x in d],
-        "color": list(color),
-        "intensity": intensity,
-    }
+    return _light("directional", "direction", d, intensity, color)
 
 
 def _translated(doc: dict, shift) -> dict:
