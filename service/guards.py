@@ -26,12 +26,14 @@ from service.api.deps import token_matches
 from service.problems import Problem, problem_response
 from service.settings import Settings, is_loopback
 
-__all__ = ["allowed_hosts", "install", "ops_open"]
+__all__ = ["DOCS_STATIC", "allowed_hosts", "install", "ops_open"]
 
 log = logging.getLogger("brass.service")
 
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
 _WILDCARD_BINDS = ("0.0.0.0", "::", "")
+# Where /docs and /redoc load their scripts, style sheet and icon from (service.main).
+DOCS_STATIC = "/docs/static"
 
 
 def allowed_hosts(settings: Settings) -> list[str]:
@@ -124,7 +126,8 @@ class HeadAsGet:
 class OpsGuard:
     """With a token and the operational endpoints closed (:func:`ops_open`): /metrics,
     /docs, /redoc and /openapi.json need the token (401), and /healthz without it
-    answers only ``{"status": …}`` and its status code (for load balancers)."""
+    answers only ``{"status": …}`` and its status code (for load balancers). The
+    docs pages' assets under :data:`DOCS_STATIC` follow the pages."""
 
     CLOSED = ("/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json")
 
@@ -135,7 +138,8 @@ class OpsGuard:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         path = scope.get("path", "")
-        if self.open or scope["type"] != "http" or path not in (*self.CLOSED, "/healthz"):
+        guarded = path in (*self.CLOSED, "/healthz") or path.startswith(DOCS_STATIC + "/")
+        if self.open or scope["type"] != "http" or not guarded:
             return await self.app(scope, receive, send)
         if token_matches(self.settings, Headers(scope=scope).get("authorization")):
             return await self.app(scope, receive, send)

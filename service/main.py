@@ -9,6 +9,7 @@ from collections.abc import AsyncIterator
 
 from fastapi import APIRouter, FastAPI
 from fastapi.openapi.utils import get_openapi
+from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
 import service
@@ -113,11 +114,14 @@ def create_app(
     directory (created if need be) for SQLite, the database for PostgreSQL."""
     settings = settings or Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    app = FastAPI(
+    # /docs and /redoc load Swagger UI, ReDoc and the favicon from fastapi-offline's
+    # copies under guards.DOCS_STATIC, not from a CDN: farms run offline.
+    app = FastAPIOffline(
         title="Brass",
         version=service.__version__,
         description=DESCRIPTION,
         lifespan=_lifespan,
+        static_url=guards.DOCS_STATIC,
     )
     app.state.settings = settings
     app.state.store = store or JobStore(settings.database)
