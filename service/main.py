@@ -7,9 +7,15 @@ import contextlib
 import logging
 from collections.abc import AsyncIterator
 
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.openapi.docs import (
+    get_redoc_html,
+    get_swagger_ui_html,
+    get_swagger_ui_oauth2_redirect_html,
+)
 from fastapi.openapi.utils import get_openapi
-from fastapi_offline import FastAPIOffline
+from fastapi.responses import HTMLResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 import service
@@ -34,6 +40,15 @@ Brass renders scene documents (a Phong ray tracer in OpenCL) in the background.
 POST a scene to `/v1/jobs`, follow the job at its `Location`, fetch its image from
 `/v1/jobs/{id}/image`. Errors are `application/problem+json` (RFC 9457).
 """
+
+# The docs pages may load from this server only. ReDoc's sidebar asks for its maker's
+# logo from a CDN whatever its options: the policy keeps the browser from sending that.
+# Swagger UI starts from an inline script; both inline their styles and use data: images.
+DOCS_POLICY = (
+    "default-src 'none'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data:; font-src 'self' data:; connect-src 'self'; worker-src 'self' blob:; "
+    "base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+)
 
 
 async def _expiry_loop(app: FastAPI) -> None:
@@ -104,6 +119,50 @@ def _openapi(app: FastAPI):
     return build
 
 
+def _docs_pages(app: FastAPI) -> None:
+    """/docs (Swagger UI) and /redoc (ReDoc) with their scripts, style sheet and icon
+    from fastapi-offline's copies under ``guards.DOCS_STATIC``, not from a CDN: farms
+    run offline. Relative to the request's root path (behind a proxy's prefix)."""
+    static = guards.DOCS_STATIC
+    app.mount(static, StaticFiles(packages=[("fastapi_offline", "static")]), name="docs-static")
+    redirect = "/docs/oauth2-redirect"
+
+    def page(response: HTMLResponse) -> HTMLResponse:
+        response.headers["Content-Security-Policy"] = DOCS_POLICY
+        return response
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return page(
+            get_swagger_ui_html(
+                openapi_url=f"{root}{app.openapi_url}",
+                title=f"{app.title} - Swagger UI",
+                swagger_js_url=f"{root}{static}/swagger-ui-bundle.js",
+                swagger_css_url=f"{root}{static}/swagger-ui.css",
+                swagger_favicon_url=f"{root}{static}/favicon.png",
+                oauth2_redirect_url=f"{root}{redirect}",
+            )
+        )
+
+    @app.get(redirect, include_in_schema=False)
+    async def swagger_ui_redirect() -> HTMLResponse:
+        return page(get_swagger_ui_oauth2_redirect_html())
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return page(
+            get_redoc_html(
+                openapi_url=f"{root}{app.openapi_url}",
+                title=f"{app.title} - ReDoc",
+                redoc_js_url=f"{root}{static}/redoc.standalone.js",
+                redoc_favicon_url=f"{root}{static}/favicon.png",
+                with_google_fonts=False,
+            )
+        )
+
+
 def create_app(
     settings: Settings | None = None,
     *,
@@ -114,14 +173,13 @@ def create_app(
     directory (created if need be) for SQLite, the database for PostgreSQL."""
     settings = settings or Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    # /docs and /redoc load Swagger UI, ReDoc and the favicon from fastapi-offline's
-    # copies under guards.DOCS_STATIC, not from a CDN: farms run offline.
-    app = FastAPIOffline(
+    app = FastAPI(
         title="Brass",
         version=service.__version__,
         description=DESCRIPTION,
         lifespan=_lifespan,
-        static_url=guards.DOCS_STATIC,
+        docs_url=None,  # _docs_pages: served from local copies
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.store = store or JobStore(settings.database)
@@ -136,5 +194,6 @@ def create_app(
     app.include_router(v1)
     app.include_router(health.router)
     app.include_router(metrics.router)
+    _docs_pages(app)
     app.openapi = _openapi(app)
     return app
