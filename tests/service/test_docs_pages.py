@@ -91,12 +91,14 @@ def _bearer() -> dict[str, str]:
 def browser():
     """Headless chromium whose only reachable host is 127.0.0.1: every other name fails
     to resolve and no proxy is used, so a request elsewhere fails instead of hanging,
-    and still shows in the performance log the tests read."""
+    and still shows in the performance log the tests read. Missing: skipped, as the
+    PostgreSQL tests are, and under CI a failure."""
     if not (os.access(CHROMEDRIVER, os.X_OK) and os.access(CHROMIUM, os.X_OK)):
-        pytest.fail(
-            "the docs pages' browser test needs Debian's chromium and chromium-driver: "
-            "bash scripts/install-system-deps --browser"
+        why = (
+            f"no {CHROMIUM} and {CHROMEDRIVER} for the docs pages' browser tests: "
+            "bash scripts/install-system-deps --browser (scripts/test does)"
         )
+        (pytest.fail if os.environ.get("CI") else pytest.skip)(why)
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
