@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import logging
 from collections.abc import AsyncIterator
+from functools import partial
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.openapi.docs import (
@@ -127,39 +128,42 @@ def _docs_pages(app: FastAPI) -> None:
     app.mount(static, StaticFiles(packages=[("fastapi_offline", "static")]), name="docs-static")
     redirect = "/docs/oauth2-redirect"
 
-    def page(response: HTMLResponse) -> HTMLResponse:
+    def page(request: Request, render, title: str, **urls: str) -> HTMLResponse:
+        """``render``'s page of the OpenAPI document with ``urls`` under the root path,
+        and the policy."""
+        root = request.scope.get("root_path", "")
+        local = {name: f"{root}{url}" for name, url in urls.items()}
+        openapi_url = f"{root}{app.openapi_url}"
+        response = render(title=f"{app.title} - {title}", openapi_url=openapi_url, **local)
         response.headers["Content-Security-Policy"] = DOCS_POLICY
         return response
 
     @app.get("/docs", include_in_schema=False)
     async def swagger_ui(request: Request) -> HTMLResponse:
-        root = request.scope.get("root_path", "")
         return page(
-            get_swagger_ui_html(
-                openapi_url=f"{root}{app.openapi_url}",
-                title=f"{app.title} - Swagger UI",
-                swagger_js_url=f"{root}{static}/swagger-ui-bundle.js",
-                swagger_css_url=f"{root}{static}/swagger-ui.css",
-                swagger_favicon_url=f"{root}{static}/favicon.png",
-                oauth2_redirect_url=f"{root}{redirect}",
-            )
+            request,
+            get_swagger_ui_html,
+            "Swagger UI",
+            swagger_js_url=f"{static}/swagger-ui-bundle.js",
+            swagger_css_url=f"{static}/swagger-ui.css",
+            swagger_favicon_url=f"{static}/favicon.png",
+            oauth2_redirect_url=redirect,
         )
 
     @app.get(redirect, include_in_schema=False)
     async def swagger_ui_redirect() -> HTMLResponse:
-        return page(get_swagger_ui_oauth2_redirect_html())
+        response = get_swagger_ui_oauth2_redirect_html()
+        response.headers["Content-Security-Policy"] = DOCS_POLICY
+        return response
 
     @app.get("/redoc", include_in_schema=False)
     async def redoc(request: Request) -> HTMLResponse:
-        root = request.scope.get("root_path", "")
         return page(
-            get_redoc_html(
-                openapi_url=f"{root}{app.openapi_url}",
-                title=f"{app.title} - ReDoc",
-                redoc_js_url=f"{root}{static}/redoc.standalone.js",
-                redoc_favicon_url=f"{root}{static}/favicon.png",
-                with_google_fonts=False,
-            )
+            request,
+            partial(get_redoc_html, with_google_fonts=False),
+            "ReDoc",
+            redoc_js_url=f"{static}/redoc.standalone.js",
+            redoc_favicon_url=f"{static}/favicon.png",
         )
 
 
