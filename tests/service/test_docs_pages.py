@@ -202,6 +202,24 @@ def test_swagger_ui_renders_the_operations_offline(browser, server, tmp_path):
 
 
 @pytest.mark.slow
+def test_swagger_ui_try_it_out_calls_this_server(browser, server):
+    """The page's policy lets Swagger UI's *Try it out* reach the API (connect-src)."""
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    _open(browser, server, "/docs", ".opblock-get [data-path='/healthz']")
+    block = browser.find_element("xpath", "//*[@data-path='/healthz']/ancestor::*[@id][1]")
+    block.find_element("css selector", ".opblock-summary-control").click()
+    WebDriverWait(browser, 30).until(lambda d: block.find_elements("css selector", ".try-out__btn"))
+    block.find_element("css selector", ".try-out__btn").click()
+    block.find_element("css selector", ".execute").click()
+    status = ".live-responses-table tbody .response-col_status"
+    WebDriverWait(browser, 30).until(lambda d: block.find_elements("css selector", status))
+    assert block.find_element("css selector", status).text.strip() == "200"
+    started, (blocked, errors) = _started(browser), _blocked(browser)
+    assert f"{server.url}/healthz" in started and not blocked and not errors
+
+
+@pytest.mark.slow
 def test_redoc_renders_the_operations_offline(browser, server, tmp_path):
     urls, blocked = _open(browser, server, "/redoc", "[data-section-id*='operation/']")
     _assert_all_local(server, "/redoc", urls)
