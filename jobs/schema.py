@@ -19,7 +19,16 @@ from datetime import UTC, datetime
 import sqlalchemy as sa
 from sqlalchemy.types import TypeDecorator
 
-__all__ = ["UTCDateTime", "claims", "images", "jobs", "metadata", "workers"]
+__all__ = [
+    "UTCDateTime",
+    "asset_chunks",
+    "assets",
+    "claims",
+    "images",
+    "jobs",
+    "metadata",
+    "workers",
+]
 
 
 class UTCDateTime(TypeDecorator):
@@ -150,4 +159,28 @@ images = sa.Table(
     sa.Column("bytes", sa.LargeBinary, nullable=False),
     sa.Column("created_at", UTCDateTime, nullable=False),
     sa.Index("ix_images_job_id", "job_id"),
+)
+
+# Uploaded mesh files (jobs.assets) when assets live in the database: the
+# description in ``assets``, the bytes in ``asset_chunks`` rows of at most 8 MiB.
+assets = sa.Table(
+    "assets",
+    metadata,
+    sa.Column("id", sa.String(71), primary_key=True),  # "sha256:" + 64 hex digits
+    sa.Column("size", sa.BigInteger, nullable=False),
+    sa.Column("description", sa.JSON, nullable=False),
+    sa.Column("created_at", UTCDateTime, nullable=False),
+)
+
+asset_chunks = sa.Table(
+    "asset_chunks",
+    metadata,
+    sa.Column(
+        "asset_id",
+        sa.String(71),
+        sa.ForeignKey("assets.id", ondelete="CASCADE", name="fk_asset_chunks_asset_id"),
+        primary_key=True,
+    ),
+    sa.Column("seq", sa.Integer, primary_key=True, autoincrement=False),
+    sa.Column("bytes", sa.LargeBinary, nullable=False),
 )

@@ -44,6 +44,7 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
+from jobs.assets import AssetStore, open_asset_store
 from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
 from jobs.images import ImageStore, NotOwned
@@ -52,6 +53,8 @@ from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
+from kernels.meshio import MeshFileLimits
+from kernels.meshresolve import resolve_meshes
 from kernels.render import RenderCancelled, Renderer, RenderError
 from kernels.scene import SceneError, SceneLimits, parse_scene
 
@@ -99,11 +102,13 @@ class Worker:
         idle_poll_seconds: float | None = None,
         storage_backoff_seconds: float = 1.0,
         max_storage_backoff_seconds: float = 300.0,
+        assets: AssetStore | None = None,
     ):
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
         self.store = store
         self.images = images
+        self.assets = assets
         self.worker_id = worker_id or _default_worker_id()
         self.device = device
         self.lease_seconds = float(lease_seconds)
@@ -193,7 +198,7 @@ class Worker:
         job, attempt = claim.job, claim.attempt
         log.info("worker %s: job %s attempt %d", self.worker_id, job.id, attempt)
         try:
-            scene = parse_scene(job.scene, self.limits)
+            scene = self._resolve(parse_scene(job.scene, self.limits))
         except SceneError as exc:
             self._fail(claim, f"invalid scene: {exc}")
             return
@@ -245,6 +250,17 @@ class Worker:
                 log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
                 return
             self._store_result(claim, result)
+
+    def _resolve(self, scene):
+        """The scene with its asset meshes read from the asset store (this host's copy,
+        fetched from the database first if need be). Without a store (a worker made
+        without one) an asset mesh fails the job, naming the object."""
+        if all(getattr(o, "resolved", True) for o in scene.objects):
+            return scene
+        source = self.assets.open if self.assets is not None else None
+        # The upload checked the asset's size against max_asset_bytes already.
+        unlimited = MeshFileLimits(max_bytes=1 << 62)
+        return resolve_meshes(scene, assets=source, limits=self.limits, file_limits=unlimited)
 
     def _owns(self, job_id: str, attempt: int) -> bool:
         try:
@@ -445,6 +461,7 @@ def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
     try:
         images = open_images(store, data_dir, stop)
         if images is not None:
+            kw.setdefault("assets", open_asset_store(store, data_dir))
             Worker(store, images, **kw).run_forever(stop)
     finally:
         store.close()

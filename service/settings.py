@@ -133,6 +133,9 @@ class Settings(BaseSettings):
     max_body_bytes: Annotated[int, Field(ge=1)] = Field(
         16 * MiB, description="largest scene document accepted (413 beyond)"
     )
+    max_asset_bytes: Annotated[int, Field(ge=1)] = Field(
+        256 * MiB, description="largest mesh file POST /v1/assets accepts (413 beyond)"
+    )
     max_pixel_samples: Annotated[int, Field(ge=1)] = Field(
         _SCENE_DEFAULTS.max_pixel_samples,
         description="width × height × samples_per_pixel (422 beyond)",

@@ -8,12 +8,21 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from jobs.assets import AssetStore, open_asset_store
 from jobs.images import DatabaseImageStore, ImageStore
 from jobs.store import JobStore
 from service.problems import Problem
 from service.settings import Settings
 
-__all__ = ["AuthDep", "ImagesDep", "SettingsDep", "StoreDep", "require_token", "token_matches"]
+__all__ = [
+    "AssetsDep",
+    "AuthDep",
+    "ImagesDep",
+    "SettingsDep",
+    "StoreDep",
+    "require_token",
+    "token_matches",
+]
 
 
 def get_settings(request: Request) -> Settings:
@@ -28,9 +37,20 @@ def get_images(request: Request) -> ImageStore | DatabaseImageStore:
     return request.app.state.images
 
 
+def get_assets(request: Request) -> AssetStore:
+    """The app's asset store, opened on first use beside its image store (the same
+    database and data directory) unless ``create_app``'s caller set one."""
+    state = request.app.state
+    assets = getattr(state, "assets", None)
+    if assets is None:
+        assets = state.assets = open_asset_store(state.store, state.settings.data_dir)
+    return assets
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
 ImagesDep = Annotated[ImageStore | DatabaseImageStore, Depends(get_images)]
+AssetsDep = Annotated[AssetStore, Depends(get_assets)]
 
 _bearer = HTTPBearer(
     auto_error=False,

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Header, Path, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from jobs.assets import check_scene_assets
 from jobs.images import ImageTooLarge
 from jobs.models import (
     IdempotencyConflict,
@@ -22,7 +23,7 @@ from jobs.models import (
 )
 from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
-from service.api.deps import ImagesDep, SettingsDep, StoreDep
+from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
 from service.problems import Problem, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
 
@@ -164,6 +165,7 @@ async def submit_job(
     response: Response,
     settings: SettingsDep,
     store: StoreDep,
+    assets: AssetsDep,
     priority: Annotated[
         int, Query(ge=-MAX_PRIORITY, le=MAX_PRIORITY, description="higher runs first")
     ] = 0,
@@ -184,6 +186,8 @@ async def submit_job(
     body = await read_body(request, settings.max_body_bytes)
     # Parsing a large mesh is CPU work: keep it off the event loop.
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
+    # A mesh by asset must name a stored one; its size counts against the limits.
+    await run_in_threadpool(check_scene_assets, scene, assets, settings.scene_limits)
     try:
         job, created = await run_in_threadpool(
             lambda: store.submit(
