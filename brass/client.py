@@ -6,6 +6,10 @@
         job = client.submit("scene.json").wait(timeout=60, progress=print)
         Path("out.png").write_bytes(job.image("png"))
 
+A scene's ``file`` meshes are uploaded as assets first (:meth:`Client.upload`,
+skipped for files the server has already, asked by hash) and named by their ids
+in the scene sent: the server never reads client paths.
+
 Results are the service's own response models (``service.schemas.JobOut``,
 ``WorkerOut``: pydantic, no FastAPI), so a change of the contract shows up here as
 a validation error, not as a missing key later. Every request has a timeout; a 429
@@ -16,6 +20,7 @@ all), other errors raise the typed errors of :mod:`brass.errors`.
 from __future__ import annotations
 
 import email.utils
+import hashlib
 import json
 import os
 import re
@@ -35,6 +40,13 @@ __all__ = ["Client", "Job", "JobPage"]
 FINISHED = ("succeeded", "failed", "cancelled")
 RETRY_STATUSES = (429, 503)
 _SAFE_ID = re.compile(r"[A-Za-z0-9_-]{1,128}")
+# api.md (Revision 2): the media type of each mesh file extension.
+MESH_MEDIA_TYPES = {
+    ".ply": "model/ply",
+    ".obj": "model/obj",
+    ".glb": "model/gltf-binary",
+    ".gltf": "model/gltf+json",
+}
 
 
 class Job:
@@ -205,18 +217,67 @@ class Client:
         priority: int = 0,
         idempotency_key: str | None = None,
         overrides: Mapping[str, Any] | None = None,
+        base_dir: str | os.PathLike | None = None,
     ) -> Job:
         """Submit a scene: a path, JSON bytes, a dict or a :class:`brass.Scene`.
 
-        ``overrides`` sets fields by path first (``{"camera.width": 320}``). The server
-        validates it: :class:`~brass.SceneRejected` lists each bad field."""
+        ``overrides`` sets fields by path first (``{"camera.width": 320}``). Each mesh
+        ``file`` is uploaded (:meth:`upload`) from ``base_dir`` (default: a path
+        scene's folder) and replaced by its asset id. The server validates the scene:
+        :class:`~brass.SceneRejected` lists each bad field."""
         headers = {"Content-Type": "application/json"}
         if idempotency_key:
             headers["Idempotency-Key"] = idempotency_key
         params = {"priority": priority} if priority else None
         body = _scene_body(scene, overrides)
+        if base_dir is None and isinstance(scene, str | os.PathLike):
+            base_dir = Path(scene).parent
+        if b'"file"' in body:  # only then can a mesh name a file (cheap test first)
+            body = json.dumps(self._with_assets(json.loads(body), base_dir)).encode()
         response = self._request("POST", "/v1/jobs", content=body, headers=headers, params=params)
         return Job(self, JobOut.model_validate(response.json()))
+
+    def upload(self, path: str | os.PathLike) -> str:
+        """Store a mesh file on the server (``POST /v1/assets``) unless it has it
+        already (``HEAD`` by the file's sha256); its asset id. The media type comes
+        from the extension (.ply, .obj, .glb, .gltf); the body is streamed."""
+        path = Path(path)
+        media = MESH_MEDIA_TYPES.get(path.suffix.lower())
+        if media is None:
+            raise ValueError(f"{path}: a mesh file ends in {', '.join(MESH_MEDIA_TYPES)}")
+        digest = hashlib.sha256()
+        with path.open("rb") as f:
+            while chunk := f.read(1 << 20):
+                digest.update(chunk)
+        asset_id = f"sha256:{digest.hexdigest()}"
+        if self._send("HEAD", f"/v1/assets/{asset_id}").status_code == 200:
+            return asset_id
+        with path.open("rb") as f:
+            headers = {"Content-Type": media, "Content-Length": str(path.stat().st_size)}
+            # Not retried on 429/503: the file object is read once.
+            response = _checked(
+                self._send("POST", "/v1/assets", content=f, headers=headers, retry=False)
+            )
+        return response.json()["id"]
+
+    def _with_assets(self, doc: dict, base_dir: str | os.PathLike | None) -> dict:
+        """``doc`` with each mesh ``file`` uploaded and named by its asset id instead
+        (each file once). A file must lie inside ``base_dir``."""
+        uploaded: dict[str, str] = {}
+        for obj in doc.get("objects") or []:
+            if not (isinstance(obj, dict) and isinstance(obj.get("file"), str)):
+                continue
+            name = obj["file"]
+            if base_dir is None:
+                raise ValueError(
+                    f"the mesh file {name!r} is read beside the scene file: submit the "
+                    "scene by its path, or pass base_dir"
+                )
+            if name not in uploaded:
+                uploaded[name] = self.upload(_inside(Path(base_dir), name))
+            del obj["file"]
+            obj["asset"] = uploaded[name]
+        return doc
 
     def job(self, job_id: str) -> Job:
         """The job with this id (:class:`~brass.NotFound` if there is none)."""
@@ -296,6 +357,15 @@ class Client:
                 return response
             time.sleep(pause)
             backoff = min(backoff * 2, 10.0)
+
+
+def _inside(root: Path, name: str) -> Path:
+    """``root / name``, which must stay inside ``root`` (links resolved)."""
+    root = root.resolve()
+    path = (root / name).resolve()
+    if not path.is_relative_to(root):
+        raise ValueError(f"the mesh file {name!r} leads outside the scene's folder {root}")
+    return path
 
 
 def _checked(response: httpx.Response) -> httpx.Response:

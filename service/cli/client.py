@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 from service.cli.common import (
     EXIT_FAILED,
@@ -129,7 +130,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
             return fail(EXIT_USAGE, f"cannot read {args.scene}: {exc.strerror}")
         try:
             job = client.submit(scene, priority=args.priority,
-                                idempotency_key=args.idempotency_key, overrides=overrides)  # fmt: skip
+                                idempotency_key=args.idempotency_key, overrides=overrides,
+                                base_dir=Path(args.scene).parent)  # fmt: skip
+        except OSError as exc:  # a mesh file the scene names
+            return fail(EXIT_USAGE, f"{args.scene}: {exc}")
         except ValueError as exc:  # an override that does not fit the document
             return fail(EXIT_USAGE, f"{args.scene}: {exc}")
         if not (args.wait or args.output):
