@@ -263,20 +263,24 @@ class Client:
     def _with_assets(self, doc: dict, base_dir: str | os.PathLike | None) -> dict:
         """``doc`` with each mesh ``file`` uploaded and named by its asset id instead
         (each file once). A file must lie inside ``base_dir``."""
-        uploaded: dict[str, str] = {}
-        for obj in doc.get("objects") or []:
-            if not (isinstance(obj, dict) and isinstance(obj.get("file"), str)):
-                continue
-            name = obj["file"]
-            if base_dir is None:
-                raise ValueError(
-                    f"the mesh file {name!r} is read beside the scene file: submit the "
-                    "scene by its path, or pass base_dir"
-                )
-            if name not in uploaded:
-                uploaded[name] = self.upload(_inside(Path(base_dir), name))
-            del obj["file"]
-            obj["asset"] = uploaded[name]
+        meshes = [
+            obj
+            for obj in doc.get("objects") or []
+            if isinstance(obj, dict) and isinstance(obj.get("file"), str)
+        ]
+        if meshes and base_dir is None:
+            raise ValueError(
+                f"the mesh file {meshes[0]['file']!r} is read beside the scene file: "
+                "submit the scene by its path, or pass base_dir"
+            )
+        # Every file is found before anything is sent: a missing one uploads none.
+        paths = {obj["file"]: _inside(Path(base_dir), obj["file"]) for obj in meshes}
+        for name, path in paths.items():
+            if not path.is_file():
+                raise FileNotFoundError(f"no mesh file {name!r} in the scene's folder")
+        uploaded = {name: self.upload(path) for name, path in paths.items()}
+        for obj in meshes:
+            obj["asset"] = uploaded[obj.pop("file")]
         return doc
 
     def job(self, job_id: str) -> Job:

@@ -34,6 +34,7 @@ import hashlib
 import json
 import os
 import re
+import time
 import uuid
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
@@ -178,6 +179,17 @@ class FileAssetStore:
         self.root = Path(data_dir) / dirname
         self.root.mkdir(parents=True, exist_ok=True)
         self.tmp = self.root / "tmp"
+        self._sweep_tmp()
+
+    def _sweep_tmp(self, older_than_seconds: float = 86400) -> None:
+        """Remove uploads a crash left in ``tmp``: one older than a day is no upload in
+        progress (a body must arrive within ``body_timeout_seconds``)."""
+        cutoff = time.time() - older_than_seconds
+        with contextlib.suppress(FileNotFoundError):
+            for entry in self.tmp.iterdir():
+                with contextlib.suppress(FileNotFoundError):
+                    if entry.name.startswith("upload-") and entry.stat().st_mtime < cutoff:
+                        entry.unlink()
 
     def _paths(self, asset_id: str) -> tuple[Path, Path]:
         hexdigest = asset_hex(asset_id)
@@ -316,7 +328,16 @@ class DatabaseAssetStore:
             seq += 1
 
     def bytes(self, asset_id: str) -> bytes:
-        return self.open(asset_id).read_bytes()
+        """The asset's bytes: through this host's cache, or straight from the database
+        where the cache cannot be written (a full or read-only disk)."""
+        try:
+            return self.open(asset_id).read_bytes()
+        except FileNotFoundError:
+            raise
+        except OSError:
+            if self.info(asset_id) is None:
+                raise FileNotFoundError(asset_id) from None
+            return b"".join(self._chunks(asset_id))
 
 
 def open_asset_store(store, data_dir: str | os.PathLike) -> AssetStore:

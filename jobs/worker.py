@@ -202,6 +202,9 @@ class Worker:
         except SceneError as exc:
             self._fail(claim, f"invalid scene: {exc}")
             return
+        except OSError as exc:  # the asset cannot be read here: this host's fault
+            self._storage_fault(claim, f"cannot read the scene's assets: {exc}")
+            return
         keeper = LeaseKeeper(
             self.store,
             job.id,
@@ -257,7 +260,7 @@ class Worker:
         without one) an asset mesh fails the job, naming the object."""
         if all(getattr(o, "resolved", True) for o in scene.objects):
             return scene
-        source = self.assets.open if self.assets is not None else None
+        source = self.assets.bytes if self.assets is not None else None
         # The upload checked the asset's size against max_asset_bytes already.
         unlimited = MeshFileLimits(max_bytes=1 << 62)
         return resolve_meshes(scene, assets=source, limits=self.limits, file_limits=unlimited)

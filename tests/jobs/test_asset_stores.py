@@ -5,6 +5,8 @@ database on PostgreSQL."""
 from __future__ import annotations
 
 import hashlib
+import os
+import time
 from pathlib import Path
 
 import pytest
@@ -148,3 +150,31 @@ def test_check_scene_assets(asset_store):
     fields = {e.path: e.message for e in exc.value.errors}
     assert set(fields) == {"objects[1].file", "objects[2].asset"}
     assert "upload" in fields["objects[1].file"] and missing in fields["objects[2].asset"]
+
+
+def test_uploads_left_by_a_crash_are_swept(store, asset_store, tmp_path):
+    root = asset_store.cache.root if isinstance(asset_store, DatabaseAssetStore) else None
+    tmp = (root or asset_store.root) / "tmp"
+    tmp.mkdir(exist_ok=True)
+    old, fresh = tmp / "upload-old", tmp / "upload-fresh"
+    old.write_bytes(b"x")
+    fresh.write_bytes(b"y")
+    os.utime(old, (time.time() - 2 * 86400,) * 2)
+    open_asset_store(store, tmp_path / "host-a")
+    assert not old.exists() and fresh.exists()
+
+
+def test_database_store_reads_uncached_when_the_cache_fails(store, tmp_path, monkeypatch):
+    if store.backend.name != "postgresql":
+        pytest.skip("the cache is the database store's")
+    data = (MESHES / "prism.obj").read_bytes()
+    info = DatabaseAssetStore(store, tmp_path / "a").put_stream([data], 1 << 20)
+    reader = DatabaseAssetStore(store, tmp_path / "b")
+
+    def full_disk(*_):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(reader.cache, "put_file", full_disk)
+    assert reader.bytes(info.id) == data and not reader.cache.exists(info.id)
+    with pytest.raises(FileNotFoundError):
+        reader.bytes("sha256:" + "3" * 64)

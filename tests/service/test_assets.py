@@ -207,3 +207,13 @@ def test_a_job_on_a_real_worker_renders_an_uploaded_asset(server, http):
     assert job.status_code == 202, job.text
     done = wait_job(http, job.json()["id"], timeout=120)
     assert done["status"] == "succeeded", done
+
+
+def test_brass_submit_names_a_missing_mesh_file(tmp_path):
+    from tests.service.test_cli_render import brass
+
+    scene = _scene_dir(tmp_path)
+    (scene.parent / "meshes" / "prism.obj").unlink()
+    res = brass("submit", str(scene), "--server", "http://127.0.0.1:9")
+    assert res.returncode == 2 and "prism.obj" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
