@@ -217,3 +217,13 @@ def test_brass_submit_names_a_missing_mesh_file(tmp_path):
     res = brass("submit", str(scene), "--server", "http://127.0.0.1:9")
     assert res.returncode == 2 and "prism.obj" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_assets_need_the_token_as_jobs_do(make_api):
+    api = make_api(token="t" * 43)
+    r = api.post("/v1/assets", content=PLY, headers={"Content-Type": "model/ply"})
+    assert r.status_code == 401
+    assert api.head(f"/v1/assets/{sha(PLY)}").status_code == 401
+    auth = {"Authorization": "Bearer " + "t" * 43}
+    r = api.post("/v1/assets", content=PLY, headers={"Content-Type": "model/ply", **auth})
+    assert r.status_code == 201 and api.head(r.headers["location"], headers=auth).status_code == 200
