@@ -28,7 +28,9 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import sqlite3
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -102,6 +104,26 @@ class Backend:
         return isinstance(exc, sa.exc.DBAPIError) and bool(exc.connection_invalidated)
 
 
+def _use_wal(cur, timeout_seconds: float) -> None:
+    """Put the database file in WAL mode (persistent: a file already in it is left).
+
+    Switching needs an exclusive lock, for which SQLite does not always wait on its
+    busy handler: processes opening a new file together (``brass serve --workers N``)
+    can get "database is locked" at once, so the switch is retried up to the busy
+    timeout."""
+    if cur.execute("PRAGMA journal_mode").fetchone()[0].lower() == "wal":
+        return
+    deadline = time.monotonic() + timeout_seconds
+    while True:
+        try:
+            cur.execute("PRAGMA journal_mode = WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.02)
+
+
 class SQLiteBackend(Backend):
     name = "sqlite"
     busy_timeout_ms = 30_000
@@ -124,7 +146,7 @@ class SQLiteBackend(Backend):
             dbapi_conn.isolation_level = None
             cur = dbapi_conn.cursor()
             cur.execute(f"PRAGMA busy_timeout = {int(timeout)}")
-            cur.execute("PRAGMA journal_mode = WAL")
+            _use_wal(cur, timeout / 1000)
             # FULL: a commit (an accepted job, a finished one) survives power loss too.
             cur.execute("PRAGMA synchronous = FULL")
             cur.execute("PRAGMA foreign_keys = ON")

@@ -8,6 +8,7 @@ operation, status and media type, and every operation must have been exercised.
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import jsonschema
 import numpy as np
@@ -21,6 +22,7 @@ from tests.service.conftest import example
 from tests.service.test_api import scene_bytes, submit
 
 TOKEN = "s3cret-token"
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class Checker:
@@ -47,6 +49,9 @@ class Checker:
         op = self.doc["paths"][template][method]
         declared = op["responses"].get(str(r.status_code))
         assert declared, f"{method} {template}: status {r.status_code} is not declared"
+        if method == "head":  # no body to check
+            self.seen.add((method, template, r.status_code))
+            return
         media = r.headers["content-type"].split(";")[0].strip()
         content = {k.split(";")[0]: v for k, v in declared.get("content", {}).items()}
         assert media in content, f"{method} {template} {r.status_code}: {media} not in {content}"
@@ -120,6 +125,23 @@ def test_workers_health_metrics_validate(api, checker):
     checker.check(api.get("/metrics"), 200)
 
 
+MESH = (ROOT / "examples" / "meshes" / "icosphere.ply").read_bytes()
+
+
+def test_asset_operations_validate(api, checker):
+    ply = {"Content-Type": "model/ply"}
+    r = api.post("/v1/assets", content=MESH, headers=ply)
+    checker.check(r, 201)
+    asset = r.json()["id"]
+    checker.check(api.post("/v1/assets", content=MESH, headers=ply), 200)
+    checker.check(api.post("/v1/assets", content=b"ply\nnot a mesh", headers=ply), 422)
+    checker.check(api.post("/v1/assets", content=MESH, headers={"Content-Type": "text/plain"}), 415)
+    checker.check(api.get(f"/v1/assets/{asset}"), 200)
+    checker.check(api.head(f"/v1/assets/{asset}"), 200)
+    checker.check(api.get(f"/v1/assets/sha256:{'0' * 64}"), 404)
+    checker.check(api.head(f"/v1/assets/sha256:{'0' * 64}"), 404)
+
+
 def test_limits_and_auth_problems_validate(make_api):
     api = make_api(max_body_bytes=64, token=TOKEN)
     checker = Checker(api.get("/openapi.json").json())
@@ -128,7 +150,12 @@ def test_limits_and_auth_problems_validate(make_api):
     checker.check(submit(api), 401)
     checker.check(api.get(f"/v1/jobs/{'0' * 32}"), 401)
     checker.check(api.get("/v1/workers"), 401)
+    checker.check(api.post("/v1/assets", content=MESH, headers={"Content-Type": "model/ply"}), 401)
     checker.check(submit(api, headers=auth), 413)
+    api = make_api(max_asset_bytes=64)
+    checker = Checker(api.get("/openapi.json").json())
+    big = api.post("/v1/assets", content=MESH, headers={"Content-Type": "model/ply"})
+    checker.check(big, 413)
 
     api = make_api(max_queue=1)
     checker.check(submit(api), 202)
@@ -149,6 +176,9 @@ def test_every_operation_is_exercised(make_api):
         ("delete", "/v1/jobs/{job_id}"),
         ("get", "/v1/jobs/{job_id}/image"),
         ("get", "/v1/workers"),
+        ("post", "/v1/assets"),
+        ("get", "/v1/assets/{asset_id}"),
+        ("head", "/v1/assets/{asset_id}"),
         ("get", "/healthz"),
         ("get", "/metrics"),
     }, "a new operation: add its responses to the tests of this file"

@@ -186,13 +186,13 @@ def _info(assets, asset_id: str) -> AssetInfo:
     return info
 
 
-@router.get("/{asset_id}", response_model=AssetOut, responses=problem_responses(401, 404))
+@router.get("/{asset_id}", response_model=AssetOut, responses=problem_responses(401, 404, 422))
 def get_asset(asset_id: AssetId, assets: AssetsDep):
     """An asset's description (404 if no such asset is stored)."""
     return AssetOut.of(_info(assets, asset_id))
 
 
-@router.head("/{asset_id}", response_class=Response, responses=problem_responses(401, 404))
+@router.head("/{asset_id}", response_class=Response, responses=problem_responses(401, 404, 422))
 def head_asset(asset_id: AssetId, assets: AssetsDep):
     """Whether an asset is stored: 200 or 404, no body."""
     _info(assets, asset_id)
