@@ -105,9 +105,10 @@ def test_another_host_reads_the_asset(store, asset_store, tmp_path):
         assert other.cache.exists(info.id)
 
 
+@pytest.mark.parametrize(
+    "store_url", ["postgresql"], indirect=True
+)  # chunks are the database store's
 def test_database_chunks(store, tmp_path, monkeypatch):
-    if store.backend.name != "postgresql":
-        pytest.skip("chunks are the database store's")
     monkeypatch.setattr(assets_mod, "CHUNK_BYTES", 1000)
     data = (MESHES / "icosphere.ply").read_bytes()
     assert len(data) > 3000
@@ -164,9 +165,10 @@ def test_uploads_left_by_a_crash_are_swept(store, asset_store, tmp_path):
     assert not old.exists() and fresh.exists()
 
 
+@pytest.mark.parametrize(
+    "store_url", ["postgresql"], indirect=True
+)  # the cache is the database store's
 def test_database_store_reads_uncached_when_the_cache_fails(store, tmp_path, monkeypatch):
-    if store.backend.name != "postgresql":
-        pytest.skip("the cache is the database store's")
     data = (MESHES / "prism.obj").read_bytes()
     info = DatabaseAssetStore(store, tmp_path / "a").put_stream([data], 1 << 20)
     reader = DatabaseAssetStore(store, tmp_path / "b")
