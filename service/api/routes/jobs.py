@@ -146,6 +146,37 @@ def _get(store, job_id: str) -> Job:
         raise _not_found(job_id) from None
 
 
+def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None):
+    """Queue the job: ``(job, created)``; a full queue is 429, a reused key 422."""
+    try:
+        return store.submit(
+            scene.model_dump(mode="json"),
+            output_format=scene.output.format,
+            priority=priority,
+            idempotency_key=key,
+            body_sha256=fingerprint,
+            max_attempts=settings.max_attempts,
+            max_queue=settings.max_queue,
+        )
+    except QueueFull as exc:
+        # The store checks the Idempotency-Key first: a replay is answered even when full.
+        raise Problem(
+            429,
+            f"{exc}; try again in {settings.retry_after_seconds} s",
+            type="queue-full",
+            title="Queue full",
+            headers={"Retry-After": str(settings.retry_after_seconds)},
+        ) from None
+    except IdempotencyConflict:
+        raise Problem(
+            422,
+            "this Idempotency-Key was already used with a different request body or "
+            "query parameters (priority)",
+            type="idempotency-key-reused",
+            title="Idempotency-Key reused",
+        ) from None
+
+
 @router.post(
     "",
     status_code=202,
@@ -188,35 +219,10 @@ async def submit_job(
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
     # A mesh by asset must name a stored one; its size counts against the limits.
     await run_in_threadpool(check_scene_assets, scene, assets, settings.scene_limits)
-    try:
-        job, created = await run_in_threadpool(
-            lambda: store.submit(
-                scene.model_dump(mode="json"),
-                output_format=scene.output.format,
-                priority=priority,
-                idempotency_key=idempotency_key,
-                body_sha256=request_fingerprint(body, priority=priority),
-                max_attempts=settings.max_attempts,
-                max_queue=settings.max_queue,
-            )
-        )
-    except QueueFull as exc:
-        # The store checks the Idempotency-Key first: a replay is answered even when full.
-        raise Problem(
-            429,
-            f"{exc}; try again in {settings.retry_after_seconds} s",
-            type="queue-full",
-            title="Queue full",
-            headers={"Retry-After": str(settings.retry_after_seconds)},
-        ) from None
-    except IdempotencyConflict:
-        raise Problem(
-            422,
-            "this Idempotency-Key was already used with a different request body or "
-            "query parameters (priority)",
-            type="idempotency-key-reused",
-            title="Idempotency-Key reused",
-        ) from None
+    job, created = await run_in_threadpool(
+        _queue, store, settings, scene, request_fingerprint(body, priority=priority),
+        priority, idempotency_key,
+    )  # fmt: skip
     out = _job_out(request, job)
     response.status_code = 202 if created else 200
     response.headers["Location"] = out.links.self
