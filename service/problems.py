@@ -107,6 +107,16 @@ def _request_validation_problem(exc: RequestValidationError) -> Problem:
 _ABSOLUTE_PATH = re.compile(r"(?<![\w/.~-])(?:/[^\s/'\"`:;,()<>\[\]{}]+){2,}")
 
 
+def body_too_large(what: str, limit: int, setting: str) -> Problem:
+    """The 413 of a request body past ``limit`` bytes, naming the setting that sets it."""
+    return Problem(
+        413,
+        f"{what} exceeds the limit of {limit} bytes ({setting})",
+        type="body-too-large",
+        title="Request body too large",
+    )
+
+
 def scrub_paths(text: str) -> str:
     """``text`` with each absolute path cut to its last part ("/srv/brass/x.exr" ->
     "…/x.exr"): errors sent to clients keep the file's name, not the server's layout

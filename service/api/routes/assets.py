@@ -19,7 +19,7 @@ from jobs.assets import AssetInfo, AssetTooLarge, BadAsset, asset_hex
 from kernels.meshio import FORMATS
 from kernels.scene import FieldError
 from service.api.deps import AssetsDep, SettingsDep
-from service.problems import Problem
+from service.problems import Problem, body_too_large
 from service.schemas import problem_responses
 
 __all__ = ["AssetOut", "router"]
@@ -86,12 +86,7 @@ def _format(content_type: str | None, format: str | None) -> str | None:
 
 
 def _too_large(limit: int) -> Problem:
-    return Problem(
-        413,
-        f"the asset exceeds the limit of {limit} bytes (max_asset_bytes)",
-        type="body-too-large",
-        title="Request body too large",
-    )
+    return body_too_large("the asset", limit, "max_asset_bytes")
 
 
 def _chunks(stream: AsyncIterator[bytes]) -> Iterator[bytes]:

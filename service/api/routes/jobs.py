@@ -24,7 +24,7 @@ from jobs.models import (
 from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
-from service.problems import Problem, scrub_paths
+from service.problems import Problem, body_too_large, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
 
 __all__ = ["read_body", "router"]
@@ -67,12 +67,7 @@ def _is_json(content_type: str | None) -> bool:
 
 async def read_body(request: Request, limit: int) -> bytes:
     """The request body, refused with 413 as soon as it is known to exceed ``limit`` bytes."""
-    too_large = Problem(
-        413,
-        f"the scene document exceeds the limit of {limit} bytes (max_body_bytes)",
-        type="body-too-large",
-        title="Request body too large",
-    )
+    too_large = body_too_large("the scene document", limit, "max_body_bytes")
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
