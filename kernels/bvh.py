@@ -31,10 +31,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["LEAF_SIZE", "Bvh", "build_bvh", "outward"]
+__all__ = ["BUILDER_VERSION", "LEAF_SIZE", "Bvh", "build_bvh", "outward"]
 
 LEAF_SIZE = 4
 MEDIAN_LIMIT = 1024
+# Bumped with any change to the trees built: it keys cached BVHs (kernels/geocache.py)
+BUILDER_VERSION = 1
 
 
 @dataclass

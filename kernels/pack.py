@@ -246,6 +246,7 @@ class DeviceScene:
     ellipsoid_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     instance_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     shape_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    geometry: list = field(default_factory=list)  # per instanced shape: its source (stats)
 
 
 def _bvh_for(lo: np.ndarray, hi: np.ndarray, real) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -274,12 +275,13 @@ def ellipsoid_bounds(rows: np.ndarray, real) -> tuple[np.ndarray, np.ndarray]:
     return b - half - pad, b + half + pad
 
 
-def device_scene(packed: Packed, real, *, bvh: bool) -> DeviceScene:
+def device_scene(packed: Packed, real, *, bvh: bool, shapes=None) -> DeviceScene:
     """Convert ``packed`` to ``real`` and, with ``bvh``, build the BVHs.
 
     Bounds are taken of the primitives as the kernel will see them (after
     rounding to ``real``), so that a rounded sphere never pokes out of its box.
-    Without ``bvh`` (the brute-force build) the trees are empty.
+    Without ``bvh`` (the brute-force build) the trees are empty.  ``shapes``
+    supplies the instanced shapes (see :func:`kernels.instancing.device_instances`).
     """
     t = time.perf_counter()
     spheres = packed.spheres.astype(real)
@@ -317,7 +319,7 @@ def device_scene(packed: Packed, real, *, bvh: bool) -> DeviceScene:
         ellipsoids=ells.reshape(-1, 4), ellipsoid_mat=e_mat, n_ellipsoids=len(e_mat),
         triangle_normals=corners.reshape(-1, 4), n_normals=len(corners),
     )  # fmt: skip
-    inst = device_instances(packed.instances, real, bvh=bvh)
+    inst = device_instances(packed.instances, real, bvh=bvh, shapes=shapes)
     arrays.update(inst.arrays)
     return DeviceScene(arrays, s_ids, packed.plane_ids, t_ids, time.perf_counter() - t, e_ids,
-                       inst.instance_ids, inst.shape_faces)  # fmt: skip
+                       inst.instance_ids, inst.shape_faces, inst.geometry)  # fmt: skip

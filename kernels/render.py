@@ -19,6 +19,7 @@ import pyopencl as cl
 
 from kernels import abi
 from kernels.device import select_device
+from kernels.geocache import DEFAULT_DEVICE_BYTES, DeviceShapes, GeometryCache
 from kernels.instancing import instanced_keys
 from kernels.pack import DeviceScene, Packed, device_scene, pack_scene
 from kernels.program import Features, build_program
@@ -93,9 +94,16 @@ def scene_features(scene: Scene, *, robust: bool = True) -> Features:
 
 
 class Renderer:
-    """One OpenCL context and queue on one device; not thread-safe."""
+    """One OpenCL context and queue on one device; not thread-safe.
 
-    def __init__(self, device: str | cl.Device | None = None):
+    ``geometry`` is this host's cache of prepared shapes (none: each shape is
+    prepared anew); ``device_bytes`` bounds the shapes kept uploaded between
+    renders (``self.shapes``, :class:`kernels.geocache.DeviceShapes`).
+    """
+
+    def __init__(self, device: str | cl.Device | None = None, *,
+                 geometry: GeometryCache | None = None,
+                 device_bytes: int = DEFAULT_DEVICE_BYTES):  # fmt: skip
         try:
             self.device = device if isinstance(device, cl.Device) else select_device(device)
             self.context = cl.Context([self.device])
@@ -103,6 +111,7 @@ class Renderer:
         except cl.Error as exc:
             raise RenderError(f"cannot open the OpenCL device: {exc}") from exc
         self.device_name = self.device.name
+        self.shapes = DeviceShapes(self._buffer, device_bytes, geometry)
 
     def _buffer(self, a: np.ndarray, dtype=None) -> cl.Buffer:
         # OpenCL refuses zero-sized buffers: pass one dummy element instead
@@ -122,7 +131,8 @@ class Renderer:
         except RuntimeError as exc:
             raise RenderError(str(exc)) from exc
         real = np.float64 if feats.fp64 else np.float32
-        return feats, program, built, device_scene(packed, real, bvh=feats.packet)
+        return feats, program, built, device_scene(packed, real, bvh=feats.packet,
+                                                   shapes=self.shapes)  # fmt: skip
 
     def primary_hits(self, scene: Scene, *, robust: bool = True,
                      features: Features | None = None) -> np.ndarray:  # fmt: skip
@@ -278,6 +288,7 @@ class Renderer:
             "mrays_per_s": rays / seconds / 1e6 if seconds > 0 else 0.0,
             "device": self.device_name,
             "kernel": variant + "".join(f" {opt.removeprefix('-cl-')}" for opt in extra_options),
+            "geometry": dev.geometry,
         }
 
 
