@@ -53,6 +53,12 @@ from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
+from kernels.geocache import (
+    DEFAULT_DEVICE_BYTES,
+    DEFAULT_HOST_BYTES,
+    GeometryCache,
+    resolve_with_cache,
+)
 from kernels.meshio import MeshFileLimits
 from kernels.meshresolve import resolve_meshes
 from kernels.render import RenderCancelled, Renderer, RenderError
@@ -81,6 +87,9 @@ class Worker:
     ``sweep_seconds``. ``renderer``: use this one instead of opening ``device``.
     ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
     worker looks for work it was not told about (default ``max(2, poll_seconds)``).
+    ``geometry_dir``: this host's prepared-geometry cache (``kernels.geocache``; None:
+    none), bounded by ``geometry_cache_bytes``; ``device_geometry_bytes`` bounds the
+    shapes the worker's renderer keeps uploaded for repeat jobs.
     """
 
     def __init__(
@@ -103,6 +112,9 @@ class Worker:
         storage_backoff_seconds: float = 1.0,
         max_storage_backoff_seconds: float = 300.0,
         assets: AssetStore | None = None,
+        geometry_dir: str | os.PathLike | None = None,
+        geometry_cache_bytes: int = DEFAULT_HOST_BYTES,
+        device_geometry_bytes: int = DEFAULT_DEVICE_BYTES,
     ):
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
@@ -135,6 +147,8 @@ class Worker:
         self._last_beat = 0.0  # monotonic time the registry last heard from us
         self._renderer = renderer
         self._own_renderer = renderer is None
+        self.geometry = _geometry_cache(geometry_dir, geometry_cache_bytes)
+        self.device_geometry_bytes = device_geometry_bytes
         # Stopping is plain attributes (no locks): request_stop runs in signal handlers.
         self._stop_event = None  # run_forever's ``stop``
         self._stop_requested = False
@@ -148,7 +162,8 @@ class Worker:
     def renderer(self) -> Renderer:
         """The worker's OpenCL context, opened on first use (RenderError if no device)."""
         if self._renderer is None:
-            self._renderer = Renderer(self.device)
+            self._renderer = Renderer(self.device, geometry=self.geometry,
+                                      device_bytes=self.device_geometry_bytes)  # fmt: skip
             log.info("worker %s: OpenCL device %s", self.worker_id, self._renderer.device_name)
         return self._renderer
 
@@ -263,7 +278,8 @@ class Worker:
         source = self.assets.bytes if self.assets is not None else None
         # The upload checked the asset's size against max_asset_bytes already.
         unlimited = MeshFileLimits(max_bytes=1 << 62)
-        return resolve_meshes(scene, assets=source, limits=self.limits, file_limits=unlimited)
+        return resolve_with_cache(scene, self.geometry, lambda s: resolve_meshes(
+            s, assets=source, limits=self.limits, file_limits=unlimited))  # fmt: skip
 
     def _owns(self, job_id: str, attempt: int) -> bool:
         try:
@@ -445,6 +461,17 @@ class Worker:
             sweep_images(self.store, self.images, self.image_ttl_seconds)
         except Exception:  # housekeeping must not stop the worker
             log.exception("worker %s: image sweep failed", self.worker_id)
+
+
+def _geometry_cache(root, max_bytes: int) -> GeometryCache | None:
+    """The host's geometry cache, or None (none asked for, or its folder cannot be made)."""
+    if root is None or max_bytes <= 0:
+        return None
+    try:
+        return GeometryCache(root, max_bytes)
+    except OSError as exc:  # a cache is an optimisation: render without it
+        log.warning("geometry cache %s unavailable: %s", root, exc)
+        return None
 
 
 def run_worker_process(database_url: str, data_dir: str, **kw) -> None:

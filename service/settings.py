@@ -27,6 +27,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from jobs.housekeeping import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
 from jobs.images import MAX_CONVERT_PIXELS
+from kernels.geocache import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.scene import SceneLimits
 
 __all__ = ["Settings", "is_loopback", "token_weakness"]
@@ -127,6 +128,19 @@ class Settings(BaseSettings):
     )
     max_storage_backoff_seconds: Annotated[float, Field(gt=0)] = Field(
         300.0, description="the longest a job waits after storage faults"
+    )
+
+    # --- geometry cache (prepared meshes and BVHs kept between jobs; kernels/geocache.py)
+    geometry_cache_bytes: Annotated[int, Field(ge=0)] = Field(
+        DEFAULT_HOST_BYTES,
+        description="bytes of prepared geometry (parsed assets, rows and BVHs) kept in "
+        "DATA_DIR/geometry-cache for the workers of this host, least recently used "
+        "evicted first; 0: no cache",
+    )
+    device_geometry_bytes: Annotated[int, Field(ge=0)] = Field(
+        DEFAULT_DEVICE_BYTES,
+        description="bytes of uploaded shapes each worker keeps in device memory for "
+        "repeat jobs, least recently used evicted first",
     )
 
     # --- limits
@@ -264,6 +278,10 @@ class Settings(BaseSettings):
             "shutdown_grace": self.shutdown_grace_seconds,
             "storage_backoff_seconds": self.storage_backoff_seconds,
             "max_storage_backoff_seconds": self.max_storage_backoff_seconds,
+            # geometry cache
+            "geometry_dir": self.data_dir / "geometry-cache",
+            "geometry_cache_bytes": self.geometry_cache_bytes,
+            "device_geometry_bytes": self.device_geometry_bytes,
         }
 
     def worker_environment(self) -> dict[str, str]:

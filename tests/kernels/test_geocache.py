@@ -99,20 +99,24 @@ def test_a_cache_hit_renders_the_cold_image_bit_for_bit(cache, precision):
 
 
 def test_a_prepared_asset_matches_the_reference(cache):
-    """An asset used once is drawn as an instance about its own centre, placed far off."""
+    """An asset used once is an instance about its box's centre: a file whose
+    coordinates lie 2·10⁶ from their origin renders as sharply as one about it."""
+    far = np.array([1e6, -2e6, 5e5])
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    mesh.apply_translation(far)
+    small = mesh.export(file_type="ply")
     doc = asset_scene("fp32", width=40, height=30)
-    far = [1e4, -2e4, 5e3]
-    doc["camera"]["position"] = list(np.add(far, [0.3, 0.4, 4]))
-    doc["camera"]["look_at"] = far
-    doc["lights"][0]["position"] = list(np.add(far, [3, 3, 6]))
-    doc["objects"][0]["transform"] = [[0.8, 0, 0, far[0]], [0, 1.2, 0, far[1]], [0, 0, 0.8, far[2]]]
-    doc["objects"][0]["asset"] = asset = (
-        "sha256:" + hashlib.sha256(small := ply_bytes(2)).hexdigest()
-    )
+    doc["camera"]["position"] = list(far + [0.3, 0.4, 4])
+    doc["camera"]["look_at"] = list(far)
+    doc["lights"][0]["position"] = list(far + [3, 3, 6])
+    del doc["objects"][0]["transform"]
+    doc["objects"][0]["asset"] = asset = "sha256:" + hashlib.sha256(small).hexdigest()
     scene = resolve_meshes(parse_scene(doc), assets={asset: small}.__getitem__)
-    image = Renderer(geometry=cache).render(scene).image
-    err = np.abs(image.astype(np.float64) - render_reference(scene)).max(axis=2)
-    assert_close(scene, err, float((err > 2 / 255).mean()), int((~np.isfinite(image)).sum()))
+    result = Renderer(geometry=cache).render(scene)
+    assert "instances=1" in result.stats["kernel"]
+    err = np.abs(result.image.astype(np.float64) - render_reference(scene)).max(axis=2)
+    nans = int((~np.isfinite(result.image)).sum())
+    assert_close(scene, err, float((err > 2 / 255).mean()), nans)
 
 
 def test_instances_of_an_asset_share_one_prepared_shape(cache):
