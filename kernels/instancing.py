@@ -191,10 +191,13 @@ def prepare_shape(arrays, centre: np.ndarray, real, *, bvh: bool = True) -> Prep
     order = np.arange(len(tris), dtype=np.int32)
     boxes, links = np.zeros((0, 4), real), np.zeros((0, 2), np.int32)
     if bvh and len(tris):
-        v = tris[:, :, :3].astype(np.float64)
-        v[:, 1] += v[:, 0]
-        v[:, 2] += v[:, 0]
-        tree = build_bvh(v.min(axis=1), v.max(axis=1))
+        # The corners as rounded, in float64; elementwise min/max of three (n, 3)
+        # arrays, several times faster than reducing (n, 3, 3) along its short axis
+        v0 = tris[:, 0, :3].astype(np.float64)
+        v1, v2 = v0 + tris[:, 1, :3], v0 + tris[:, 2, :3]
+        lo = np.minimum(np.minimum(v0, v1), v2)
+        hi = np.maximum(np.maximum(v0, v1), v2)
+        tree = build_bvh(lo, hi)
         blo, bhi = outward(tree.lo, tree.hi, real)
         boxes = np.zeros((2 * len(tree.lo), 4), real)
         boxes[0::2, :3], boxes[1::2, :3] = blo, bhi
