@@ -75,7 +75,7 @@ FORMAT_VERSION = 1
 _ALIGN = 64
 _MAX_HEADER = 1 << 16
 _DTYPES = {"<f4", "<f8", "<i4", "<i8"}
-_SEEN = 16  # entries remembered per process (mapped, so they cost address space only)
+_SEEN = 8  # entries each process keeps mapped: an evicted one frees its disk space when let go
 _STALE_TMP_SECONDS = 3600  # a temporary file this old was left by a crashed writer
 SUFFIX = ".geo"
 

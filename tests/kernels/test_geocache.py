@@ -128,6 +128,27 @@ def test_instances_of_an_asset_share_one_prepared_shape(cache):
     assert np.array_equal(first.image, again.image)
 
 
+def test_two_assets_in_one_scene_join_like_a_cold_render(cache):
+    """Two shapes in the shared arrays (links moved by the nodes before): cold, host, device."""
+    other = ply_bytes(3)
+    other_id = "sha256:" + hashlib.sha256(other).hexdigest()
+    doc = asset_scene(copies=2)
+    doc["objects"][1]["asset"] = other_id
+
+    def scene():
+        found = {ASSET: PLY, other_id: other}
+        return resolve_with_cache(parse_scene(doc), cache,
+                                  lambda s: resolve_meshes(s, assets=found.__getitem__))  # fmt: skip
+
+    cold = Renderer().render(scene())
+    Renderer(geometry=cache).render(scene())
+    renderer = Renderer(geometry=cache)
+    host, device = renderer.render(scene()), renderer.render(scene())
+    assert sources(host) == ["host", "host"] and sources(device) == ["device", "device"]
+    assert [g["triangles"] for g in device.stats["geometry"]] == [20480, 1280]
+    assert np.array_equal(host.image, cold.image) and np.array_equal(device.image, cold.image)
+
+
 def test_the_key_separates_precision_and_builder_version(cache, monkeypatch):
     arrays, centre, shape = the_shape(np.float32)
     assert cache.put_shape(ASSET, centre, np.float32, shape)
