@@ -2,7 +2,8 @@
 
 Two levels, both keyed by the shape key (an asset's ``sha256:…``, which a file
 mesh shares, or an inline shape's ``inline:…`` hash), the precision and the
-BVH builder's version (:data:`kernels.bvh.BUILDER_VERSION`):
+BVH builder's version (:data:`kernels.bvh.BUILDER_VERSION`), with a hash of
+the code that makes the entries (:func:`code_version`):
 
 * :class:`GeometryCache`, one folder per host (``data_dir/geometry-cache``),
   shared by every worker process there.  It holds two kinds of entry: a
@@ -27,11 +28,13 @@ import pyopencl: the renderer hands :class:`DeviceShapes` its upload function.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import logging
 import mmap
 import os
+import sys
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -78,6 +81,25 @@ _DTYPES = {"<f4", "<f8", "<i4", "<i8"}
 _SEEN = 8  # entries each process keeps mapped: an evicted one frees its disk space when let go
 _STALE_TMP_SECONDS = 3600  # a temporary file this old was left by a crashed writer
 SUFFIX = ".geo"
+
+
+@functools.cache
+def code_version() -> str:
+    """A hash of the modules whose code decides what an entry holds.
+
+    With it in every key, a change to the reader, the degenerate-face rule, the
+    rows or the BVH builder can never serve entries the old code made, even
+    when BUILDER_VERSION or FORMAT_VERSION was not bumped.
+    """
+    from kernels import bvh, faces, instancing, meshio, scene_arrays
+
+    h = hashlib.sha256()
+    for module in (bvh, faces, instancing, meshio, scene_arrays, sys.modules[__name__]):
+        try:
+            h.update(Path(module.__file__).read_bytes())
+        except (OSError, TypeError):  # no source file (a frozen build): the name alone
+            h.update(module.__name__.encode())
+    return h.hexdigest()[:16]
 
 
 class _Corrupt(ValueError):
@@ -191,7 +213,8 @@ class GeometryCache:
         self._seen: OrderedDict[str, tuple[tuple, object]] = OrderedDict()
 
     def _path(self, *parts: str) -> tuple[Path, str]:
-        key_hash = hashlib.sha256("|".join(parts).encode()).hexdigest()
+        key = "|".join((*parts, f"code={code_version()}"))
+        key_hash = hashlib.sha256(key.encode()).hexdigest()
         return self.root / f"{key_hash}{SUFFIX}", key_hash
 
     def _load(self, parts: tuple[str, ...], check: Callable) -> object | None:

@@ -149,7 +149,7 @@ def test_two_assets_in_one_scene_join_like_a_cold_render(cache):
     assert np.array_equal(host.image, cold.image) and np.array_equal(device.image, cold.image)
 
 
-def test_the_key_separates_precision_and_builder_version(cache, monkeypatch):
+def test_the_key_separates_precision_builder_and_code(cache, monkeypatch):
     arrays, centre, shape = the_shape(np.float32)
     assert cache.put_shape(ASSET, centre, np.float32, shape)
     hit = cache.shape(ASSET, centre, np.float32)
@@ -161,6 +161,10 @@ def test_the_key_separates_precision_and_builder_version(cache, monkeypatch):
     assert cache.shape(ASSET, centre, np.float32) is None
     monkeypatch.undo()
     assert cache.shape(ASSET, centre, np.float32) is not None
+    # Other code that makes entries (the reader, the rows, the builder): other keys
+    monkeypatch.setattr(geocache, "code_version", lambda: "another")
+    assert cache.shape(ASSET, centre, np.float32) is None
+    monkeypatch.undo()
     # File names are hashes: no part of the key reaches the folder
     names = os.listdir(cache.root)
     assert names and all(len(n) == 64 + len(".geo") and n.endswith(".geo") for n in names)
