@@ -415,7 +415,8 @@ class DeviceShapes:
 
     def _host_or_build(self, arrays, key, centre, real, bvh) -> tuple[PreparedShape, str]:
         shape = self.cache.shape(key, centre, real, bvh) if self.cache is not None else None
-        if shape is not None:
+        # The instances' ranges count the mesh's kept faces: the entry must agree
+        if shape is not None and len(shape.order) == len(arrays.kept):
             return shape, "host"
         shape = prepare_shape(arrays, centre, real, bvh=bvh)
         if self.cache is not None:
