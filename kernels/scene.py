@@ -22,14 +22,17 @@ from typing import Annotated, Any, Literal
 from pydantic import (
     BeforeValidator,
     Field,
+    SerializerFunctionWrapHandler,
     Strict,
     TypeAdapter,
     ValidationError,
     field_validator,
+    model_serializer,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
 
+from kernels.animation import FrameRange, Track, check_animation, check_tracks
 from kernels.scene_errors import FieldError, PathError, SceneError, errors_of, shown
 from kernels.scene_objects import Mesh, Plane, SceneObject, Sphere, Transform, Triangle
 from kernels.scene_types import (
@@ -50,6 +53,7 @@ __all__ = [
     "Camera",
     "DirectionalLight",
     "FieldError",
+    "FrameRange",
     "Material",
     "Mesh",
     "Output",
@@ -60,6 +64,7 @@ __all__ = [
     "SceneError",
     "SceneLimits",
     "Sphere",
+    "Track",
     "Transform",
     "Triangle",
     "check_limits",
@@ -184,6 +189,24 @@ class Scene(Model):
     objects: list[SceneObject]
     render: RenderSettings = RenderSettings()
     output: Output = Output()
+    # Animation (scene.md Revision 2; kernels/animation.py): a still scene has neither.
+    frames: FrameRange | None = None
+    animate: list[Track] = []
+
+    @model_serializer(mode="wrap")
+    def _drop_still(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """A still scene dumps as before Revision 2: no ``frames``, no ``animate``."""
+        out = handler(self)
+        if out.get("frames") is None:
+            out.pop("frames", None)
+        if not out.get("animate"):
+            out.pop("animate", None)
+        return out
+
+    @model_validator(mode="after")
+    def _check_tracks(self) -> Scene:
+        check_tracks(self)
+        return self
 
     @model_validator(mode="after")
     def _check_materials(self) -> Scene:
@@ -269,6 +292,10 @@ class SceneLimits:
     max_image_side: int = 16384  # camera.width and camera.height each
     max_lights: int = 64
     max_materials: int = 1024
+    # Animation: each frame is also held to the limits above, as a still scene.
+    max_frames: int = 10_000
+    max_animation_pixel_samples: int = 1 << 35  # frames × width × height × spp, all frames
+    max_tracks: int = 64  # entries of animate
 
 
 def _refuse_constant(name: str):
@@ -309,6 +336,7 @@ def parse_scene(data: bytes | str | dict | Any, limits: SceneLimits | None = Non
     except ValidationError as exc:
         raise SceneError(errors_of(exc)) from None
     check_limits(scene, limits or SceneLimits())
+    check_animation(scene, limits)
     return scene
 
 

@@ -158,6 +158,17 @@ class Settings(BaseSettings):
     max_materials: Annotated[int, Field(ge=0)] = Field(
         _SCENE_DEFAULTS.max_materials, description="materials a scene defines (422 beyond)"
     )
+    # --- animation (kernels/animation.py; docs/scene-format.md "Animation")
+    max_frames: Annotated[int, Field(ge=1)] = Field(
+        _SCENE_DEFAULTS.max_frames, description="frames of one scene (422 beyond)"
+    )
+    max_animation_pixel_samples: Annotated[int, Field(ge=1)] = Field(
+        _SCENE_DEFAULTS.max_animation_pixel_samples,
+        description="frames × width × height × samples_per_pixel of one scene (422 beyond)",
+    )
+    max_tracks: Annotated[int, Field(ge=0)] = Field(
+        _SCENE_DEFAULTS.max_tracks, description="animate tracks of one scene (422 beyond)"
+    )
     max_queue: Annotated[int, Field(ge=1)] = Field(
         1000, description="queued jobs beyond which a submission is refused (429)"
     )
@@ -227,6 +238,9 @@ class Settings(BaseSettings):
             max_image_side=self.max_image_side,
             max_lights=self.max_lights,
             max_materials=self.max_materials,
+            max_frames=self.max_frames,
+            max_animation_pixel_samples=self.max_animation_pixel_samples,
+            max_tracks=self.max_tracks,
         )
 
     @cached_property
