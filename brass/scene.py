@@ -97,11 +97,16 @@ def parse_value(text: str) -> Any:
 
 
 def apply_overrides(doc: dict, overrides: Mapping[str, Any]) -> dict:
-    """``doc`` with each ``path: value`` set, in order (a deep copy; ``doc`` is untouched)."""
+    """``doc`` with each ``path: value`` set, in order (a deep copy; ``doc`` is untouched).
+
+    A field set so holds in every frame: a track of ``animate`` that animates it is
+    dropped."""
+    from kernels.animation import without_tracks
+
     doc = json.loads(json.dumps(doc))
     for path, value in overrides.items():
         set_path(doc, path, value)
-    return doc
+    return without_tracks(doc, overrides)
 
 
 def read_document(source: str | os.PathLike | bytes | Mapping) -> dict:

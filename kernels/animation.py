@@ -219,7 +219,7 @@ def resolve_path(scene: Scene, path: str) -> Target:
     if m := _LISTED.fullmatch(path):
         name, index, field = m.group(1), int(m.group(2)), m.group(3)
         items = getattr(scene, name)
-        if format_loc((name, index, field)) != path:
+        if f"{name}[{index}].{field}" != path:  # one spelling per field: no leading zeros
             raise ValueError(f"write the index without leading zeros: {name}[{index}].{field}")
         if index >= len(items):
             raise ValueError(f"{name}[{index}] does not exist: the scene has {len(items)} {name}")
@@ -328,8 +328,11 @@ def frame_numbers(scene: Scene) -> list[int]:
     return scene.frames.numbers() if scene.frames is not None else []
 
 
-class _Plan:
-    """The tracks of a scene resolved and grouped by the model they change."""
+class Plan:
+    """The tracks of a scene resolved and grouped by the model they change.
+
+    ``tracks``: (index in animate, :class:`Target`, key frames, key values) each;
+    ``groups``: {Target.group: those of its tracks}."""
 
     def __init__(self, scene: Scene):
         self.scene = scene
@@ -353,7 +356,7 @@ class _Plan:
         return self._extents[key]
 
 
-def _model(scene: Scene, group: tuple) -> Any:
+def model_of(scene: Scene, group: tuple) -> Any:
     if group[0] in ("objects", "lights"):
         return getattr(scene, group[0])[group[1]]
     if group[0] == "materials":
@@ -364,10 +367,10 @@ def _model(scene: Scene, group: tuple) -> Any:
 _RGB = TypeAdapter(RGB)
 
 
-def _rebuilt(plan: _Plan, group: tuple, updates: dict[str, Any]) -> Any:
+def rebuilt(plan: Plan, group: tuple, updates: dict[str, Any]) -> Any:
     """The model of ``group`` with the fields in ``updates`` (plain floats and lists)
     set, validated as a still scene's; raises ValidationError or PathError."""
-    model = _model(plan.scene, group)
+    model = model_of(plan.scene, group)
     if group[0] in _FIELDS["scene"]:
         return _RGB.validate_python(updates[None])
     if isinstance(model, Mesh):
@@ -375,7 +378,7 @@ def _rebuilt(plan: _Plan, group: tuple, updates: dict[str, Any]) -> Any:
     return type(model).model_validate({**model.model_dump(), **updates})
 
 
-def _transformed(plan: _Plan, mesh: Mesh, rows: list) -> Mesh:
+def _transformed(plan: Plan, mesh: Mesh, rows: list) -> Mesh:
     """``mesh`` (its arrays shared) under ``rows``, checked as the mesh's field is."""
     transform = tuple(tuple(r) for r in rows)
     try:
@@ -394,14 +397,14 @@ def _transformed(plan: _Plan, mesh: Mesh, rows: list) -> Mesh:
     return moved.with_arrays(mesh.arrays)  # the exact check; raises PathError
 
 
-def _updates(entries: list, values: dict[int, np.ndarray], row: int) -> dict[str, Any]:
+def updates_at(entries: list, values: dict[int, np.ndarray], row: int) -> dict[str, Any]:
     return {
         target.field: values[i][row].reshape(target.shape).tolist()
         for i, target, _kf, _v in entries
     }
 
 
-def _frame_error(entries: list, group_path: str, frame: int, exc: Exception) -> FieldError:
+def frame_error(entries: list, group_path: str, frame: int, exc: Exception) -> FieldError:
     """One error for a frame whose group failed, at the track of the failing field."""
     if isinstance(exc, ValidationError):
         items = [(e.path, e.message) for e in errors_of(exc)]
@@ -413,7 +416,7 @@ def _frame_error(entries: list, group_path: str, frame: int, exc: Exception) -> 
     return FieldError(f"animate[{index}].keys", f"frame {frame}: {path}: {message}")
 
 
-def _group_path(group: tuple) -> str:
+def group_path(group: tuple) -> str:
     if group[0] == "materials":
         return f"materials.{group[1]}"
     return format_loc(group)
@@ -432,15 +435,15 @@ def scene_for_frame(scene: Scene, frame: int, *, limits: SceneLimits | None = No
         have = f"{frames.start} to {frames.end}, step {frames.step}" if frames else "none"
         message = f"frame {frame} is not one of the scene's frames ({have})"
         raise SceneError([FieldError("frames", message)])
-    plan = _Plan(scene)
+    plan = Plan(scene)
     values = plan.values(np.array([frame], np.float64))
     changed: dict[tuple, Any] = {}
     errors = []
     for group, entries in plan.groups.items():
         try:
-            changed[group] = _rebuilt(plan, group, _updates(entries, values, 0))
+            changed[group] = rebuilt(plan, group, updates_at(entries, values, 0))
         except (ValidationError, PathError, ValueError) as exc:
-            errors.append(_frame_error(entries, _group_path(group), frame, exc))
+            errors.append(frame_error(entries, group_path(group), frame, exc))
     if errors:
         raise SceneError(errors)
     still = scene.model_copy(update={**_assembled(scene, changed), "frames": None, "animate": []})
@@ -470,63 +473,12 @@ def _assembled(scene: Scene, changed: dict[tuple, Any]) -> dict[str, Any]:
 
 def check_animation(scene: Scene, limits: SceneLimits | None = None) -> None:
     """Refuse a scene with too many frames or tracks, or with a frame that is not a
-    valid scene (raises :class:`SceneError`: at ``frames``, ``animate``, or
-    ``animate[i].keys`` naming the frame and the field, the first bad frame of each
-    model).
+    valid scene: :class:`SceneError` at ``frames``, ``animate``, or ``animate[i].keys``
+    naming the frame and the field (the first bad frame of each animated model).
+    ``parse_scene`` calls it; see :mod:`kernels.animation_check`."""
+    from kernels.animation_check import check_every_frame
 
-    Values are interpolated for all frames at once; each animated model is validated
-    only at the frames where its values change."""
-    from kernels.scene import SceneLimits
-
-    limits = limits or SceneLimits()
-    if scene.frames is None:
-        return
-    errors = _limit_errors(scene, limits)
-    if errors:
-        raise SceneError(errors)
-    if not scene.animate:
-        return
-    plan = _Plan(scene)
-    numbers = np.array(scene.frames.numbers(), np.float64)
-    values = plan.values(numbers)
-    for group, entries in plan.groups.items():
-        stacked = np.concatenate([values[e[0]] for e in entries], axis=1)
-        first = int(np.argmax(~np.isfinite(stacked).all(axis=1)))
-        if not np.isfinite(stacked[first]).all():
-            overflow = ValueError("interpolates to a number beyond the float64 range")
-            errors.append(_frame_error(entries, _group_path(group), int(numbers[first]), overflow))
-            continue
-        rows = np.flatnonzero(np.r_[True, (stacked[1:] != stacked[:-1]).any(axis=1)])
-        for row in rows:
-            try:
-                _rebuilt(plan, group, _updates(entries, values, row))
-            except (ValidationError, PathError, ValueError) as exc:
-                errors.append(_frame_error(entries, _group_path(group), int(numbers[row]), exc))
-                break
-    if errors:
-        raise SceneError(errors)
-
-
-def _limit_errors(scene: Scene, limits: SceneLimits) -> list[FieldError]:
-    count = scene.frames.count
-    errors = []
-    if count > limits.max_frames:
-        message = f"{count} frames exceed the limit of {limits.max_frames} (max_frames)"
-        errors.append(FieldError("frames", message + ": render fewer, or in several jobs"))
-    total = count * scene.pixel_samples
-    if total > limits.max_animation_pixel_samples:
-        errors.append(
-            FieldError(
-                "frames",
-                f"{count} frames × width × height × samples_per_pixel = {total} exceeds the "
-                f"limit of {limits.max_animation_pixel_samples} (max_animation_pixel_samples): "
-                "fewer frames, a lower resolution or fewer samples",
-            )
-        )
-    if len(scene.animate) > limits.max_tracks:
-        message = f"{len(scene.animate)} tracks exceed the limit of {limits.max_tracks}"
-        errors.append(FieldError("animate", message + " (max_tracks)"))
-    return errors
+    check_every_frame(scene, limits)
 
 
 # ---------------------------------------------------------------------------

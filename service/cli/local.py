@@ -37,6 +37,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     except SceneError as exc:
         lines = "\n".join(f"  {e}" for e in exc.errors)
         return fail(EXIT_USAGE, f"{args.scene} is not a valid scene:\n{lines}")
+    if args.frames is not None or scene.frames is not None:
+        from service.cli.frames import render_frames
+
+        return render_frames(args, scene, fmt)
     try:
         stats = _render_and_write(args, scene, fmt)
     except KeyboardInterrupt:
@@ -137,6 +141,14 @@ def register(sub) -> None:
         help="8-bit formats: round(255·clamp(v)) (the spec) or the seed's min(255, 255·v) truncated",
     )
     p.add_argument("--naive", action="store_true", help="the textbook (non-robust) kernel variant")
+    p.add_argument(
+        "--frames",
+        nargs="?",
+        const="all",
+        metavar="A-B",
+        help="an animated scene: every frame, or frames A to B (or one, N), each to "
+        "OUTPUT_%%04d (out.png: out_0001.png, …)",
+    )
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("devices", help="list OpenCL devices", description=cmd_devices.__doc__)
