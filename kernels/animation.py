@@ -138,36 +138,35 @@ def _key_value(v: Any) -> Any:
 
 
 def _finite(x: float) -> float:
-    if not math.isfinite(x):
+    if not math.isfinite(x):  # the message of every other number field (message_of)
         raise PydanticCustomError("finite_number", "must be a finite number")
     return x
 
 
 _NUM = {"type": "number"}
-_VEC3_SCHEMA = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
-_ROW_SCHEMA = {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4}
-KeyValue = Annotated[
-    Any,
-    PlainValidator(_key_value),
-    WithJsonSchema(
+_VALUE_SCHEMA = {
+    "anyOf": [
+        _NUM,
+        {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
         {
-            "anyOf": [
-                _NUM,
-                _VEC3_SCHEMA,
-                {"type": "array", "items": _ROW_SCHEMA, "minItems": 3, "maxItems": 3},
-            ],
-            "description": "the field's value at this frame: the kind of the field the path names",
-        }
-    ),
-]
+            "type": "array",
+            "items": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
+            "minItems": 3,
+            "maxItems": 3,
+        },
+    ],
+    "description": "the field's value at this frame: the kind of the field the path names",
+}
+KeyValue = Annotated[Any, PlainValidator(_key_value), WithJsonSchema(_VALUE_SCHEMA)]
 # Key frames may lie outside frames (a track may start before the first frame).
 _KeyFrame = integer(ge=-MAX_FRAME, le=MAX_FRAME)
+_FRAME_SCHEMA = {"type": "integer", "minimum": -MAX_FRAME, "maximum": MAX_FRAME}
 Key = Annotated[
     tuple[_KeyFrame, KeyValue],
     WithJsonSchema(
         {
             "type": "array",
-            "prefixItems": [{"type": "integer"}, {}],
+            "prefixItems": [_FRAME_SCHEMA, _VALUE_SCHEMA],
             "minItems": 2,
             "maxItems": 2,
             "description": "[frame, value]",

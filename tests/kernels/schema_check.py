@@ -22,6 +22,9 @@ SCHEMA_SILENT_RULES = re.compile(
     r"must differ from camera\.position|must not be parallel|triangle is degenerate"
     r"|must be invertible|beyond the float64 range|give one per vertex"
     r"|must be non-zero|is out of range|unknown material|exceeds? the limit"
+    # Animation: what a path names, key order, a value of the field's kind, every frame.
+    r"|must be ≥ frames\.start|animatable field|does not exist|leading zeros|defines no material"
+    r"|animated by animate|sort the keys|, as \S+ is, got|needs frames|^frame \d+: "
 )
 
 
