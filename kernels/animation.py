@@ -343,9 +343,9 @@ class Plan:
             self.groups.setdefault(entry[1].group, []).append(entry)
         self._extents: dict[int, np.ndarray | None] = {}
 
-    def values(self, at: np.ndarray) -> dict[int, np.ndarray]:
-        """{track index: (F, n) values at the frames ``at``}."""
-        return {i: interpolate(kf, v, at) for i, _t, kf, v in self.tracks}
+    def values(self, at: np.ndarray, entries: list | None = None) -> dict[int, np.ndarray]:
+        """{track index: (F, n) values at the frames ``at``}, of ``entries`` (default: all)."""
+        return {i: interpolate(kf, v, at) for i, _t, kf, v in entries or self.tracks}
 
     def extent(self, mesh: Mesh) -> np.ndarray | None:
         """max |vertex| per axis of a resolved mesh (once per shape), else None."""

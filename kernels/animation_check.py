@@ -78,8 +78,9 @@ def check_every_frame(scene: Scene, limits: SceneLimits | None = None) -> None:
         return
     plan = Plan(scene)
     numbers = np.array(scene.frames.numbers(), np.float64)
-    values = plan.values(numbers)
     for group, entries in plan.groups.items():
+        # One model's tracks at a time: at most (frames × 17) floats in memory.
+        values = plan.values(numbers, entries)
         error = _first_bad_frame(plan, group, entries, values, numbers)
         if error is not None:
             errors.append(error)

@@ -434,3 +434,29 @@ def test_the_reference_of_a_frame_matches_the_kernel(renderer, accuracy_report, 
     nans = int((~np.isfinite(image)).sum())
     accuracy_report("animation.json frame 12", precision, float(err.max()), beyond, 0.0, nans)
     assert_close(frame, err, beyond, nans)
+
+
+# ---------------------------------------------------------------------------
+# At submit
+
+
+def test_submit_refuses_a_bad_frame_with_a_422_naming_it(tmp_path):
+    """The real app on a SQLite file (no workers): POST /v1/jobs parses with the
+    service's limits, so a bad frame or too many frames is a 422 at its path."""
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(data_dir=tmp_path, max_frames=20))
+    with TestClient(app, base_url="http://localhost") as client:
+        good = animated(("objects[0].radius", [[1, 1.0], [9, 2.0]]))
+        assert client.post("/v1/jobs", json=good).status_code == 202
+        bad = animated(("objects[0].radius", [[1, 1.0], [5, -1.0]]))
+        answer = client.post("/v1/jobs", json=bad)
+        assert answer.status_code == 422
+        errors = answer.json()["errors"]
+        assert errors[0]["path"] == "animate[0].keys" and "frame 3" in errors[0]["message"]
+        answer = client.post("/v1/jobs", json=base(frames={"start": 1, "end": 21}))
+        assert answer.status_code == 422 and answer.json()["errors"][0]["path"] == "frames"
+    app.state.store.close()
