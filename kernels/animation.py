@@ -11,11 +11,13 @@ Three layers, each used by the next:
   (run by the ``Scene`` model) refuses a path that names no animatable field, keys
   out of order and values of the wrong shape, each at its JSON path.
 * :func:`interpolate` computes a track's values at many frames at once (numpy).
-* :func:`scene_for_frame` builds one frame's scene; :func:`check_animation` (run by
-  ``parse_scene``) validates every frame. Both re-validate only the models an
-  animated field belongs to, with the same pydantic models as a still scene, so a
-  frame is accepted exactly when the equivalent still document would be. A mesh is
-  never re-parsed: its arrays are shared and only its ``transform`` changes.
+* :func:`scene_for_frame` builds one frame's scene: it re-validates only the models
+  an animated field belongs to, with the pydantic models of a still scene, so a frame
+  is accepted exactly when the equivalent still document would be. A mesh is never
+  re-parsed: its arrays are shared and only its ``transform`` changes.
+  :func:`check_animation` (run by ``parse_scene``) validates every frame: numpy
+  screens over all frames, and the same models for the frames they flag
+  (:mod:`kernels.animation_check`).
 """
 
 from __future__ import annotations
