@@ -20,6 +20,7 @@ from kernels.animation import (
     check_animation,
     frame_numbers,
     interpolate,
+    resolve_path,
     scene_for_frame,
 )
 from kernels.reference import render_reference
@@ -276,28 +277,56 @@ def test_two_tracks_that_meet_are_refused_at_the_one_naming_the_field():
     ]
 
 
+def _random_track(rng, path: str):
+    """Two or three keys at random frames in 0 … 10, values from a small grid, so that
+    zeros, coincident points and flat transforms happen exactly."""
+    frames = sorted(rng.choice(11, size=int(rng.integers(2, 4)), replace=False).tolist())
+
+    def value():
+        if path.endswith("transform"):
+            rows = [list(r) for r in IDENTITY]
+            rows[int(rng.integers(3))] = [*rng.integers(-1, 2, 3).tolist(), 0]
+            return rows
+        if path.endswith(("radius", "fov_y", "reflectivity")):
+            return float(rng.choice([-1, 0, 0.5, 1, 2, 90, 180, 200]))
+        return rng.integers(-1, 2, 3).tolist()
+
+    return path, [[f, value()] for f in frames]
+
+
+POOL = [
+    "objects[0].radius", "objects[0].transform", "objects[3].transform", "camera.position",
+    "camera.look_at", "camera.up", "camera.fov_y", "lights[1].direction", "objects[1].normal",
+    "materials.matte.reflectivity", "materials.matte.diffuse", "background",
+]  # fmt: skip
+
+
 def test_check_animation_agrees_with_scene_for_frame_frame_by_frame():
-    """The fast whole-animation check refuses a scene exactly when some frame's scene
-    cannot be built (random radius and scale keys, seeded)."""
+    """The screened whole-animation check reports, for each animated model, the error
+    of the first frame whose scene cannot be built, word for word (random tracks,
+    seeded)."""
     rng = np.random.default_rng(7)
-    for _ in range(40):
-        radius = [[int(f), float(v)] for f, v in zip([1, 5, 9], rng.uniform(-0.3, 1.5, 3), strict=True)]  # fmt: skip
-        z = rng.uniform(-1, 1)
-        scale = [[1, IDENTITY], [9, [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, z, 0]]]]
-        doc = animated(("objects[0].radius", radius), ("objects[3].transform", scale))
+    refused = 0
+    for _ in range(150):
+        paths = rng.choice(POOL, size=int(rng.integers(1, 4)), replace=False)
+        doc = animated(*(_random_track(rng, str(p)) for p in paths), frames={"start": 0, "end": 10})  # fmt: skip
         scene = Scene.model_validate(doc)  # the tracks checked, the frames not yet
-        bad = []
+        first: dict[tuple, tuple] = {}  # {the model: its first bad frame's error}
         for n in frame_numbers(scene):
             try:
                 scene_for_frame(scene, n)
-            except SceneError:
-                bad.append(n)
+            except SceneError as exc:
+                for e in exc.errors:
+                    track = scene.animate[int(e.path[len("animate[") :].split("]")[0])]
+                    first.setdefault(resolve_path(scene, track.path).group, (e.path, e.message))
         try:
             check_animation(scene)
-            refused = False
-        except SceneError:
-            refused = True
-        assert refused == bool(bad), (radius, z, bad)
+            found = {}
+        except SceneError as exc:
+            found = {e.path: e.message for e in exc.errors}
+        assert found == dict(first.values()), doc["animate"]
+        refused += bool(found)
+    assert 30 < refused < 120  # both verdicts are well represented
 
 
 @pytest.mark.parametrize(("z", "accepted"), [(1.5e-12, True), (0.5e-12, False)])
