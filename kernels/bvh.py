@@ -53,7 +53,7 @@ __all__ = ["BUILDER_VERSION", "LEAF_SIZE", "MAX_DEPTH", "Bvh", "build_bvh", "out
 BUILDER_VERSION = 2
 LEAF_SIZE = 4
 # Radix nodes up to this size become the top-level SAH's items
-CLUSTER = 256
+CLUSTER = 512
 BINS = 16
 # Below the kernel's BVH_STACK (64), with room to spare
 MAX_DEPTH = 56
@@ -67,22 +67,33 @@ class Bvh:
     link: np.ndarray  # (nodes, 2) int32, see the module docstring
 
 
+def _spread(v: np.ndarray) -> np.ndarray:
+    """Insert two zero bits between the bits of 21-bit integers (uint64)."""
+    v = v & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    return (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+
+
+# _spread of every 11-bit integer: two table look-ups spread a 21-bit one
+_SPREAD11 = _spread(np.arange(2048, dtype=np.uint64))
+
+
 def _morton(points: np.ndarray) -> np.ndarray:
     """63-bit Morton codes of points (n, 3), 21 bits per axis over their bounds."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    span = np.where(hi > lo, hi - lo, 1.0)
-    q = np.clip(((points - lo) / span * (2**21 - 1)).astype(np.uint64), 0, 2**21 - 1)
-
-    def spread(v):
-        # Insert two zero bits between the bits of a 21-bit integer
-        v = v & np.uint64(0x1FFFFF)
-        v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
-        v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
-        v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
-        v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
-        return (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
-
-    return (spread(q[:, 0]) << np.uint64(2)) | (spread(q[:, 1]) << np.uint64(1)) | spread(q[:, 2])
+    p = np.ascontiguousarray(points.T)  # rows: numpy reduces a (n, 3) array's columns slowly
+    lo, hi = p.min(axis=1), p.max(axis=1)
+    scale = (2**21 - 1) / np.where(hi > lo, hi - lo, 1.0)
+    code = np.zeros(p.shape[1], np.uint64)
+    for axis in range(3):
+        x = p[axis] - lo[axis]
+        x *= scale[axis]
+        q = np.clip(x, 0, 2**21 - 1, out=x).astype(np.int64)
+        spread = _SPREAD11[q & 2047] | (_SPREAD11[q >> 11] << np.uint64(33))
+        code |= spread << np.uint64(2 - axis)
+    return code
 
 
 def _ceil_log2(x: np.ndarray) -> np.ndarray:

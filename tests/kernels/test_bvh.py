@@ -59,7 +59,7 @@ def random_boxes(n: int, seed: int = 1, offset: float = 0.0, size: float = 0.02)
     return centre - half, centre + half
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 17, 256, 257, 1000, 20_000])
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 17, 512, 513, 1000, 20_000])
 def test_valid_tree_at_every_size(n):
     lo, hi = random_boxes(n)
     check_tree(build_bvh(lo, hi), lo, hi)
