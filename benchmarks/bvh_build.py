@@ -14,13 +14,17 @@ Scenes: icospheres (a subdivided icosahedron, 20·4^k faces, as a triangle
 soup) seen whole from 3 units away, and 10 000 random spheres (seeded) in a
 cube.  Build: median of ``--runs`` calls on the primitive bounds
 ``kernels.pack.device_scene`` gives the builder, the builders taken in turn
-in each round.  Kernel: ``stats['kernel_seconds']``, 1 spp, no shadows (the
+in each round; build CPU: the CPU seconds of those calls (numpy runs them
+on this one thread).  Kernel: ``stats['kernel_seconds']``, 1 spp, no shadows (the
 primary rays and their shading), median of ``--runs`` renders after one
 warm-up render per builder, the builders again in turn (the machine is
-shared: alternating spreads the load over all of them).  Embree:
+shared: alternating spreads the load over all of them); kernel CPU: the CPU
+seconds of PoCL's threads in that render, which the load does not inflate
+as it does the wall time.  Embree:
 ``embreex`` (Embree 4) intersecting the same camera rays with the same
-triangles, one ``run`` call (its loop over the rays is single-threaded; the
-Brass kernel uses every core PoCL gives it).  Bytes/prim: the device arrays
+triangles, median of ``--runs`` ``run`` calls after one that builds its BVH
+(its loop over the rays is single-threaded; the Brass kernel uses every core
+PoCL gives it).  Bytes/prim: the device arrays
 of that kind (primitives, materials, boxes, links) over the primitive count.
 SAH cost: ``kernels.bvh.sah_cost`` (expected node visits plus primitive
 tests for a ray through the root box).
@@ -144,8 +148,8 @@ def footprint(scene: Scene, kind: str) -> float:
     return sum(arrays[k].nbytes for k in names) / len(arrays[f"{kind}_mat"])
 
 
-def embree_seconds(scene: Scene, tri: np.ndarray) -> float:
-    """Embree's time for the primary hits of ``scene``'s camera rays on triangles ``tri``.
+def embree_seconds(scene: Scene, tri: np.ndarray, runs: int) -> tuple[float, float] | None:
+    """Embree's (wall, CPU) seconds, medians of ``runs``, for the primary hits of the rays.
 
     None without ``embreex`` (the ``bench`` extra).
     """
@@ -163,9 +167,12 @@ def embree_seconds(scene: Scene, tri: np.ndarray) -> float:
     embree = rtcore_scene.EmbreeScene()
     mesh_construction.TriangleMesh(embree, tri.astype(np.float32))
     embree.run(o[:1], d[:1])  # builds Embree's BVH
-    t = time.perf_counter()
-    embree.run(o, d)
-    return time.perf_counter() - t
+    times = []
+    for _ in range(runs):
+        t, cpu = time.perf_counter(), time.thread_time()
+        embree.run(o, d)  # in this thread
+        times.append((time.perf_counter() - t, time.thread_time() - cpu))
+    return tuple(np.median(times, axis=0).tolist())
 
 
 def measure(name: str, scene: Scene, builders: dict, args, renderer, tri=None) -> list[dict]:
@@ -175,9 +182,9 @@ def measure(name: str, scene: Scene, builders: dict, args, renderer, tri=None) -
     rows = {k: {"scene": name, "n": len(lo), "builder": k, "build": []} for k in use}
     for _ in range(args.runs):
         for label, builder in use.items():
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.thread_time()
             tree = builder(lo, hi)
-            rows[label]["build"].append(time.perf_counter() - t)
+            rows[label]["build"].append((time.perf_counter() - t, time.thread_time() - cpu))
             rows[label].update(nodes=len(tree.link), sah=sah_cost(tree))
     for label, builder in use.items():
         with patched(builder):
@@ -188,21 +195,36 @@ def measure(name: str, scene: Scene, builders: dict, args, renderer, tri=None) -
     for _ in range(args.runs if renderer is not None else 0):
         for label, builder in use.items():
             with patched(builder):
-                rows[label]["kernel"].append(renderer.render(scene).stats["kernel_seconds"])
-    embree = None if tri is None or renderer is None else embree_seconds(scene, tri)
+                rows[label]["kernel"].append(kernel_seconds(renderer, scene))
+    embree = None if tri is None or renderer is None else embree_seconds(scene, tri, args.runs)
     for r in rows.values():
-        r["build"] = float(np.median(r["build"]))
-        r["kernel"] = float(np.median(r["kernel"])) if r["kernel"] else None
+        r["build"] = tuple(np.median(r["build"], axis=0).tolist())
+        r["kernel"] = tuple(np.median(r["kernel"], axis=0).tolist()) if r["kernel"] else None
         r["embree"] = embree
         print(_row(r), flush=True)
     return list(rows.values())
 
 
+def kernel_seconds(renderer: Renderer, scene: Scene) -> tuple[float, float]:
+    """(``kernel_seconds``, CPU seconds of PoCL's threads) of one render.
+
+    PoCL runs the kernel on its own threads, so the process's CPU time less
+    this thread's (packing, the BVH build, waiting) is the kernel's.
+    """
+    cpu, own = time.process_time(), time.thread_time()
+    wall = renderer.render(scene).stats["kernel_seconds"]
+    return wall, (time.process_time() - cpu) - (time.thread_time() - own)
+
+
+def _ms(pair, i: int) -> str:
+    return "" if pair is None else f"{pair[i] * 1e3:.0f} ms"
+
+
 def _row(r: dict) -> str:
-    kernel = "" if r["kernel"] is None else f"{r['kernel'] * 1e3:.0f} ms"
-    embree = "" if r["embree"] is None else f"{r['embree'] * 1e3:.0f} ms"
-    return (f"| {r['scene']} | {r['n']} | {r['builder']} | {r['build'] * 1e3:.1f} ms | "
-            f"{r['build'] / r['n'] * 1e6:.2f} µs | {r['nodes'] / r['n']:.3f} | {r['sah']:.1f} | "
+    kernel = f"{_ms(r['kernel'], 0)} | {_ms(r['kernel'], 1)}"
+    embree = f"{_ms(r['embree'], 0)} | {_ms(r['embree'], 1)}"
+    return (f"| {r['scene']} | {r['n']} | {r['builder']} | {r['build'][0] * 1e3:.1f} ms | "
+            f"{r['build'][1] * 1e3:.1f} ms | {r['build'][1] / r['n'] * 1e6:.2f} µs | {r['nodes'] / r['n']:.3f} | {r['sah']:.1f} | "
             f"{r['bytes']:.1f} | {kernel} | {embree} |")  # fmt: skip
 
 
@@ -233,9 +255,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.width}x{args.height}, median of {args.runs}, device "
           f"{renderer.device_name if renderer else '-'}, load average before "
           f"{os.getloadavg()[0]:.1f}")  # fmt: skip
-    print("| scene | primitives | builder | build | per primitive | nodes/prim | SAH cost | "
-          "bytes/prim | kernel | Embree |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| scene | primitives | builder | build | build CPU | CPU per primitive | nodes/prim | "
+          "SAH cost | bytes/prim | kernel | kernel CPU | Embree | Embree CPU |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in (int(s) for s in args.sizes.split(",")):
         level = round(np.log(n / 20) / np.log(4))
         if 20 * 4**level != n:

@@ -165,3 +165,16 @@ def test_sah_cost_below_the_median_split():
     tree, yardstick = build_bvh(lo, hi), median_tree(lo, hi)
     check_tree(yardstick, lo, hi)
     assert sah_cost(tree) < sah_cost(yardstick)
+
+
+def test_benchmark_tables_old_and_new_side_by_side(capsys):
+    """benchmarks/bvh_build, build side only: a row per builder, the new tree the cheapest."""
+    from benchmarks.bvh_build import main
+
+    main(["--sizes", "1280", "--spheres", "500", "--runs", "1", "--no-render"])
+    rows = [line.split("|") for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| icosphere") or line.startswith("| random")]  # fmt: skip
+    assert [r[3].strip() for r in rows] == ["new", "morton", "median"] * 2
+    for table in (rows[:3], rows[3:]):
+        sah = {r[3].strip(): float(r[8]) for r in table}
+        assert sah["new"] < sah["morton"] and sah["new"] < 1.05 * sah["median"]
