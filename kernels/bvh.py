@@ -28,9 +28,9 @@ The kernel's leaf test takes ``LEAF_SIZE`` from here (``kernels.abi``).
 ``BUILDER_VERSION`` changes whenever the trees built change (the geometry
 cache keys on it).
 
-Node 0 is the root; the top tree's interior nodes come first, then the
-radix nodes level by level, so that siblings lie side by side.  Each
-node's ``link``:
+Nodes are numbered depth first: node 0 is the root and each left child
+comes right after its parent (the kernel walks left first, so a subtree's
+nodes lie together in memory).  Each node's ``link``:
 
 * ``link[i] = (first, count)`` with ``count > 0``: a leaf of primitives
   ``order[first : first + count]`` (``order`` is the Morton order, and the
@@ -112,6 +112,11 @@ def _half_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
 
 
+# A node as one float64 row: lo, hi, link (exact as float64: |link| < 2^53), so
+# that numbering the nodes depth first moves each node with one row copy
+ROW = 8
+
+
 @dataclass
 class _Level:
     """One level of the radix tree, its nodes in Morton order.
@@ -124,9 +129,17 @@ class _Level:
     first: np.ndarray
     count: np.ndarray
     inner: np.ndarray
-    lo: np.ndarray | None = None
-    hi: np.ndarray | None = None
+    # (k, ROW) by _fit: box lo, box hi, then room for the link (see _ROW_*)
+    rows: np.ndarray | None = None
     height: np.ndarray | None = None
+
+    @property
+    def lo(self) -> np.ndarray:
+        return self.rows[:, 0:3]
+
+    @property
+    def hi(self) -> np.ndarray:
+        return self.rows[:, 3:6]
 
 
 def _radix_split(codes: np.ndarray, a: np.ndarray, m: np.ndarray, depth: int, leaf_size: int):
@@ -165,11 +178,17 @@ def _radix(codes: np.ndarray, leaf_size: int) -> list[_Level]:
         count = np.stack([split, m - split], axis=1).ravel()
 
 
-def _fit(levels: list[_Level], lo: np.ndarray, hi: np.ndarray) -> None:
-    """Each node's box (over Morton-sorted bounds ``lo``, ``hi``) and height."""
+def _fit(levels: list[_Level], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Each node's box (over Morton-sorted bounds ``lo``, ``hi``) and height.
+
+    Returns ``rank`` (n + 1): at each leaf's first slot, the number of leaves
+    before it in the Morton order (``rank[n]`` all of them).
+    """
     leaf_first = [lv.first[~lv.inner] for lv in levels]
     firsts = np.concatenate(leaf_first)
     o = np.argsort(firsts, kind="stable")
+    rank = np.zeros(len(lo) + 1, np.int64)
+    rank[firsts[o]], rank[-1] = np.arange(len(o)), len(o)
     # Sorted by first slot, the leaves tile the Morton order: one reduceat each way
     leaf_lo, leaf_hi = np.empty((len(o), 3)), np.empty((len(o), 3))
     leaf_lo[o] = np.minimum.reduceat(lo, firsts[o], axis=0)
@@ -178,14 +197,15 @@ def _fit(levels: list[_Level], lo: np.ndarray, hi: np.ndarray) -> None:
     below = None
     for lv, llo, lhi in reversed(list(zip(levels, np.split(leaf_lo, cuts), np.split(leaf_hi, cuts),
                                           strict=True))):  # fmt: skip
-        lv.lo, lv.hi = np.empty((len(lv.first), 3)), np.empty((len(lv.first), 3))
+        lv.rows = np.empty((len(lv.first), ROW))
         lv.height = np.zeros(len(lv.first), np.int64)
-        lv.lo[~lv.inner], lv.hi[~lv.inner] = llo, lhi
+        lv.rows[~lv.inner, 0:3], lv.rows[~lv.inner, 3:6] = llo, lhi
         if below is not None:
-            lv.lo[lv.inner] = np.minimum(below.lo[0::2], below.lo[1::2])
-            lv.hi[lv.inner] = np.maximum(below.hi[0::2], below.hi[1::2])
+            lv.rows[lv.inner, 0:3] = np.minimum(below.lo[0::2], below.lo[1::2])
+            lv.rows[lv.inner, 3:6] = np.maximum(below.hi[0::2], below.hi[1::2])
             lv.height[lv.inner] = 1 + np.maximum(below.height[0::2], below.height[1::2])
         below = lv
+    return rank
 
 
 def _bin_costs(lo, hi, cent, seg, cmin, scale, k):
@@ -278,11 +298,12 @@ def _clusters(levels: list[_Level]) -> list[np.ndarray]:
     return out
 
 
-def _top(levels: list[_Level], clusters: list[np.ndarray], cluster_id: np.ndarray):
-    """The SAH tree over the clusters: (links, lo, hi) of its interior nodes, root first.
+def _top(levels: list[_Level], clusters: list[np.ndarray], leaves: np.ndarray):
+    """The SAH tree over the clusters, or None where it would be deeper than ``MAX_DEPTH``.
 
-    ``cluster_id`` is each cluster's node number in the final tree; None where
-    the tree would be deeper than ``MAX_DEPTH``.
+    ``leaves`` is each cluster's leaf count.  Returns the interior nodes'
+    (pre, lo, hi, right child's pre) and each cluster's (depth, leaves to its
+    left, right turns), the terms of :func:`_preorder`, in the final tree.
     """
     lo = np.concatenate([lv.lo[c] for lv, c in zip(levels, clusters, strict=True)])
     hi = np.concatenate([lv.hi[c] for lv, c in zip(levels, clusters, strict=True)])
@@ -292,65 +313,105 @@ def _top(levels: list[_Level], clusters: list[np.ndarray], cluster_id: np.ndarra
     if (depth[leaf] + height[item[leaf]]).max() > MAX_DEPTH:
         return None
     inner = np.flatnonzero(~leaf)
-    ref = np.where(leaf, cluster_id[np.maximum(item, 0)], np.cumsum(~leaf) - 1)
-    link = np.stack([ref[kid[inner, 0]], -ref[kid[inner, 1]]], axis=1)
-    # Boxes upwards, the deepest interior nodes first (their children are made after them)
+    # Upwards, the deepest first (children are made after their parents): boxes, leaf counts
     nlo, nhi = np.empty((len(kid), 3)), np.empty((len(kid), 3))
     nlo[leaf], nhi[leaf] = lo[item[leaf]], hi[item[leaf]]
-    for d in range(int(depth.max()), -1, -1):
-        ids = inner[depth[inner] == d]
-        nlo[ids] = np.minimum(nlo[kid[ids, 0]], nlo[kid[ids, 1]])
-        nhi[ids] = np.maximum(nhi[kid[ids, 0]], nhi[kid[ids, 1]])
-    return link, nlo[inner], nhi[inner]
+    count = np.zeros(len(kid), np.int64)
+    count[leaf] = leaves[item[leaf]]
+    by_depth = [inner[depth[inner] == d] for d in range(int(depth.max()) + 1)]
+    for ids in reversed(by_depth):
+        left, right = kid[ids, 0], kid[ids, 1]
+        nlo[ids], nhi[ids] = np.minimum(nlo[left], nlo[right]), np.maximum(nhi[left], nhi[right])
+        count[ids] = count[left] + count[right]
+    # Downwards: leaves to the left and right turns on the way
+    before, turns = np.zeros(len(kid), np.int64), np.zeros(len(kid), np.int64)
+    for ids in by_depth:
+        left, right = kid[ids, 0], kid[ids, 1]
+        before[left], before[right] = before[ids], before[ids] + count[left]
+        turns[left], turns[right] = turns[ids], turns[ids] + 1
+    pre = _preorder(depth, before, turns)
+    cl = np.empty((len(lo), 3), np.int64)
+    cl[item[leaf]] = np.stack([depth[leaf], before[leaf], turns[leaf]], axis=1)
+    return (pre[inner], nlo[inner], nhi[inner], pre[kid[inner, 1]]), cl
 
 
-def _assemble(levels: list[_Level], order: np.ndarray) -> Bvh:
+def _preorder(depth, before, turns):
+    """A node's depth-first number from its depth, the leaves left of it and its right turns.
+
+    Before a node come its ``depth`` ancestors and the subtrees left of its
+    path, one per right turn: full binary trees holding ``before`` leaves in
+    all, so ``2 * before - turns`` nodes.
+    """
+    return depth + 2 * before - turns
+
+
+def _assemble(levels: list[_Level], order: np.ndarray, rank: np.ndarray) -> Bvh:
     """The Bvh: an SAH tree over the clusters on top of the radix levels below them.
 
-    Its nodes: the top tree's interior nodes first (root 0), then the kept
-    radix nodes level by level (siblings side by side).  Leaves keep their
-    Morton slots, so ``order`` is the Morton order.  Without clusters below
-    the root, or where the top tree would be too deep, the radix tree alone.
+    Numbered depth first (each left child right after its parent), in one
+    pass down the levels with :func:`_preorder`.  Leaves keep their Morton
+    slots, so ``order`` is the Morton order.  Without clusters below the
+    root, or where the top tree would be too deep, the radix tree alone (its
+    root taken as the one cluster).
     """
     clusters = _clusters(levels)
+    top = None
     if not clusters[0][0]:
-        kept = [clusters[0]]
-        for up, c in zip(levels, clusters[1:], strict=False):
-            kept.append(np.repeat(kept[-1][up.inner], 2) | c)
-        base = int(sum(c.sum() for c in clusters)) - 1  # a binary tree's interior nodes
-        ids = _new_ids(kept, base)
-        cluster_id = np.concatenate([i[c] for i, c in zip(ids, clusters, strict=True)])
-        top = _top(levels, clusters, cluster_id)
-        if top is not None:
-            return _joined(levels, order, kept, ids, top)
-    kept = [np.ones(len(lv.first), bool) for lv in levels]
-    return _joined(levels, order, kept, _new_ids(kept, 0), None)
+        first = np.concatenate([lv.first[c] for lv, c in zip(levels, clusters, strict=True)])
+        count = np.concatenate([lv.count[c] for lv, c in zip(levels, clusters, strict=True)])
+        top = _top(levels, clusters, rank[first + count] - rank[first])
+    if top is None:
+        clusters = [np.zeros(len(lv.first), bool) for lv in levels]
+        clusters[0][0] = True
+        first, cl, inner = np.zeros(1, np.int64), np.zeros((1, 3), np.int64), None
+    else:
+        inner, cl = top
+    out = np.empty((2 * int(rank[-1]) - 1, ROW))  # a full binary tree over the leaves
+    if inner is not None:
+        out[inner[0]] = np.concatenate([inner[1], inner[2], (inner[0] + 1)[:, None],
+                                        -inner[3][:, None]], axis=1)  # fmt: skip
+    _radix_nodes(levels, clusters, cl, rank, out)
+    return Bvh(order.astype(np.int32), np.ascontiguousarray(out[:, 0:3]),
+               np.ascontiguousarray(out[:, 3:6]), out[:, 6:8].astype(np.int32))  # fmt: skip
 
 
-def _joined(levels, order, kept, ids, top) -> Bvh:
-    """The top tree's (links, lo, hi), if any, then the ``kept`` radix nodes numbered ``ids``."""
-    links, los, his = ([], [], []) if top is None else ([top[0]], [top[1]], [top[2]])
-    for n, (lv, kp) in enumerate(zip(levels, kept, strict=True)):
-        link = np.empty((len(lv.first), 2), np.int64)
-        link[~lv.inner, 0], link[~lv.inner, 1] = lv.first[~lv.inner], lv.count[~lv.inner]
-        if lv.inner.any():
-            link[lv.inner, 0], link[lv.inner, 1] = ids[n + 1][0::2], -ids[n + 1][1::2]
-        links.append(link[kp])
-        los.append(lv.lo[kp])
-        his.append(lv.hi[kp])
-    return Bvh(order.astype(np.int32), np.concatenate(los), np.concatenate(his),
-               np.concatenate(links).astype(np.int32))  # fmt: skip
+def _radix_nodes(levels, clusters, cl, rank, out) -> None:
+    """Write the radix nodes at and below the clusters into ``out`` (rows, depth first).
 
-
-def _new_ids(kept: list[np.ndarray], base: int) -> list[np.ndarray]:
-    """Per level, each kept node's number (from ``base``, in level order), -1 elsewhere."""
-    out, start = [], base
-    for kp in kept:
-        ids = np.full(len(kp), -1, np.int64)
-        ids[kp] = start + np.arange(int(kp.sum()))
-        start += int(kp.sum())
-        out.append(ids)
-    return out
+    ``cl`` is each cluster's (depth, leaves to its left, right turns) in the
+    final tree; a node below it adds its own from the cluster down.
+    """
+    owner, turns = np.full(1, -1, np.int64), np.zeros(1, np.int64)
+    shift = np.zeros((0, 3), np.int64)
+    for n, (lv, c) in enumerate(zip(levels, clusters, strict=True)):
+        if n:
+            up = levels[n - 1]
+            owner = np.repeat(owner[up.inner], 2)
+            turns = np.repeat(turns[up.inner], 2) + np.tile([0, 1], int(up.inner.sum()))
+        k = int(c.sum())
+        if k:
+            owner[c] = len(shift) + np.arange(k)
+            # Per cluster: what its terms add to those a node below it counts itself
+            mine = cl[len(shift) : len(shift) + k] - np.stack(
+                [np.full(k, n), rank[lv.first[c]], turns[c]], axis=1)  # fmt: skip
+            shift = np.vstack([shift, mine])
+        kept = owner >= 0
+        if not kept.any():
+            continue
+        rows = lv.rows if kept.all() else lv.rows[kept]
+        first, count, inner = lv.first[kept], lv.count[kept], lv.inner[kept]
+        s = shift[owner[kept]]
+        pre = _preorder(n + s[:, 0], rank[first] + s[:, 1], turns[kept] + s[:, 2])
+        # A leaf: its slots; an interior node: the left child next, the right one
+        # after the left's subtree (2 * its leaves - 1 nodes)
+        left = levels[n + 1].count[0::2] if n + 1 < len(levels) else np.zeros(0, np.int64)
+        lcount = np.zeros(len(lv.first), np.int64)
+        lcount[lv.inner] = left
+        lcount = lcount[kept][inner]
+        rows[:, 6] = np.where(inner, pre + 1, first)
+        rows[:, 7] = count
+        rows[inner, 7] = -(pre[inner] + 2 * (rank[first[inner] + lcount] - rank[first[inner]]))
+        out[pre] = rows
 
 
 def build_bvh(lo: np.ndarray, hi: np.ndarray, leaf_size: int = LEAF_SIZE) -> Bvh:
@@ -364,8 +425,7 @@ def build_bvh(lo: np.ndarray, hi: np.ndarray, leaf_size: int = LEAF_SIZE) -> Bvh
     codes = codes[order]
     slo, shi = np.take(lo, order, axis=0), np.take(hi, order, axis=0)
     levels = _radix(codes, leaf_size)
-    _fit(levels, slo, shi)
-    return _assemble(levels, order)
+    return _assemble(levels, order, _fit(levels, slo, shi))
 
 
 def sah_cost(tree: Bvh) -> float:
