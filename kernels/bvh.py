@@ -199,11 +199,12 @@ def _fit(levels: list[_Level], lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
                                           strict=True))):  # fmt: skip
         lv.rows = np.empty((len(lv.first), ROW))
         lv.height = np.zeros(len(lv.first), np.int64)
-        lv.rows[~lv.inner, 0:3], lv.rows[~lv.inner, 3:6] = llo, lhi
+        inner, leaf = np.flatnonzero(lv.inner), np.flatnonzero(~lv.inner)
+        lv.rows[leaf, 0:3], lv.rows[leaf, 3:6] = llo, lhi
         if below is not None:
-            lv.rows[lv.inner, 0:3] = np.minimum(below.lo[0::2], below.lo[1::2])
-            lv.rows[lv.inner, 3:6] = np.maximum(below.hi[0::2], below.hi[1::2])
-            lv.height[lv.inner] = 1 + np.maximum(below.height[0::2], below.height[1::2])
+            lv.rows[inner, 0:3] = np.minimum(below.lo[0::2], below.lo[1::2])
+            lv.rows[inner, 3:6] = np.maximum(below.hi[0::2], below.hi[1::2])
+            lv.height[inner] = 1 + np.maximum(below.height[0::2], below.height[1::2])
         below = lv
     return rank
 
@@ -371,8 +372,8 @@ def _assemble(levels: list[_Level], order: np.ndarray, rank: np.ndarray) -> Bvh:
         out[inner[0]] = np.concatenate([inner[1], inner[2], (inner[0] + 1)[:, None],
                                         -inner[3][:, None]], axis=1)  # fmt: skip
     _radix_nodes(levels, clusters, cl, rank, out)
-    return Bvh(order.astype(np.int32), np.ascontiguousarray(out[:, 0:3]),
-               np.ascontiguousarray(out[:, 3:6]), out[:, 6:8].astype(np.int32))  # fmt: skip
+    # lo and hi stay views of the rows: the callers round them to the kernel's type anyway
+    return Bvh(order.astype(np.int32), out[:, 0:3], out[:, 3:6], out[:, 6:8].astype(np.int32))
 
 
 def _radix_nodes(levels, clusters, cl, rank, out) -> None:
