@@ -399,19 +399,26 @@ def _radix_nodes(levels, clusters, cl, rank, out) -> None:
         kept = owner >= 0
         if not kept.any():
             continue
-        rows = lv.rows if kept.all() else lv.rows[kept]
-        first, count, inner = lv.first[kept], lv.count[kept], lv.inner[kept]
-        s = shift[owner[kept]]
-        pre = _preorder(n + s[:, 0], rank[first] + s[:, 1], turns[kept] + s[:, 2])
+        # The left child of each interior node: its primitive count
+        lcount = levels[n + 1].count[0::2] if n + 1 < len(levels) else np.zeros(0, np.int64)
+        if kept.all():
+            rows, first, count, inner, own, turn = (lv.rows, lv.first, lv.count, lv.inner,
+                                                    owner, turns)  # fmt: skip
+        else:
+            rows, first, count, inner = (
+                lv.rows[kept],
+                lv.first[kept],
+                lv.count[kept],
+                lv.inner[kept],
+            )
+            own, turn, lcount = owner[kept], turns[kept], lcount[kept[lv.inner]]
+        pre = _preorder(n + shift[own, 0], rank[first] + shift[own, 1], turn + shift[own, 2])
         # A leaf: its slots; an interior node: the left child next, the right one
         # after the left's subtree (2 * its leaves - 1 nodes)
-        left = levels[n + 1].count[0::2] if n + 1 < len(levels) else np.zeros(0, np.int64)
-        lcount = np.zeros(len(lv.first), np.int64)
-        lcount[lv.inner] = left
-        lcount = lcount[kept][inner]
         rows[:, 6] = np.where(inner, pre + 1, first)
         rows[:, 7] = count
-        rows[inner, 7] = -(pre[inner] + 2 * (rank[first[inner] + lcount] - rank[first[inner]]))
+        at = first[inner]
+        rows[inner, 7] = -(pre[inner] + 2 * (rank[at + lcount] - rank[at]))
         out[pre] = rows
 
 
