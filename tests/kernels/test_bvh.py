@@ -169,7 +169,15 @@ def test_sah_cost_below_the_median_split():
 
 def test_benchmark_tables_old_and_new_side_by_side(capsys):
     """benchmarks/bvh_build, build side only: a row per builder, the new tree the cheapest."""
-    from benchmarks.bvh_build import main
+    import subprocess
+
+    from benchmarks.bvh_build import OLD_COMMIT, ROOT, main
+
+    # The old builders come from git history (absent from a shallow clone)
+    found = subprocess.run(["git", "cat-file", "-e", f"{OLD_COMMIT}^{{commit}}"], cwd=ROOT,
+                           capture_output=True).returncode == 0  # fmt: skip
+    if not found:
+        pytest.skip(f"commit {OLD_COMMIT[:7]} (the old builders) is not in this checkout")
 
     main(["--sizes", "1280", "--spheres", "500", "--runs", "1", "--no-render"])
     rows = [line.split("|") for line in capsys.readouterr().out.splitlines()
