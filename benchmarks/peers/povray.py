@@ -160,11 +160,14 @@ def _stat(name: str, text: str) -> float:
     return float(m.group(1))
 
 
-def render(scene: Scene, output: str | Path | None = None, *, threads: int = 2) -> PovTiming:
-    """Render ``scene`` with POV-Ray; write the PNG to ``output`` if given."""
+def render(
+    scene: Scene, output: str | Path | None = None, *, threads: int = 2, sdl: str | None = None
+) -> PovTiming:
+    """Render ``scene`` with POV-Ray (its SDL ``sdl`` if given: benchmarks/meshes.py's
+    ``mesh2``); write the PNG to ``output`` if given."""
     with tempfile.TemporaryDirectory(prefix="brass-pov-") as tmp:
         # POV-Ray's I/O restrictions allow the working directory: work there
-        Path(tmp, "scene.pov").write_text(scene_to_pov(scene))
+        Path(tmp, "scene.pov").write_text(scene_to_pov(scene) if sdl is None else sdl)
         cam = scene.camera
         cmd = [
             POVRAY, "scene.pov", f"+W{cam.width}", f"+H{cam.height}", "-D", "-A", "+Q9",
