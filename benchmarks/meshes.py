@@ -318,11 +318,13 @@ def peers_table(rows: list[dict]) -> list[str]:
 
 
 def jobs_table(rows: list[dict]) -> list[str]:
-    out = ["| mesh | job | POST → succeeded | render_seconds | bvh_seconds | kernel_seconds | "
-           "render / kernel | program built |", "|---" * 8 + "|"]  # fmt: skip
+    out = ["| mesh | job | POST → succeeded | outside the render | render_seconds | bvh_seconds "
+           "| kernel_seconds | render / kernel | program built |", "|---" * 9 + "|"]  # fmt: skip
     for r in rows:
         for label, j in (r.get("job") or {}).items():
-            out.append(f"| {r['name']} | {label} | {_s(j['wall'])} | {_s(j['render_seconds'])} | "
+            outside = j["wall"] - j["render_seconds"]
+            out.append(f"| {r['name']} | {label} | {_s(j['wall'])} | {_s(outside)} | "
+                       f"{_s(j['render_seconds'])} | "
                        f"{_s(j['bvh_seconds'])} | {_s(j['kernel_seconds'])} | "
                        f"{j['render_seconds'] / j['kernel_seconds']:.2f}× | "
                        f"{j['program_built']} |")  # fmt: skip
@@ -406,11 +408,11 @@ def plot(rows: list[dict], path: Path) -> Path:
 # -- the run ----------------------------------------------------------------------------
 
 
-def run(args, log=print) -> str:
+def run(args, renderer=None, log=print) -> str:
     """Every section; the markdown of the results."""
     from kernels.render import Renderer
 
-    renderer = Renderer()
+    renderer = renderer or Renderer()
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
     icos = []
     for level in args.levels:
