@@ -107,7 +107,22 @@ def compare(renderer, camera: dict, precision: str, level=LEVEL, size=SIZE) -> d
                        float(np.sqrt(np.mean(vals**2))) if vals.size else 0.0)  # fmt: skip
     worst = np.unravel_index(np.argmax(diff), diff.shape)
     return {"mesh": a, "sphere": b, "diff": diff, "stats": stats, "worst": worst,
-            "worst_region": "silhouette" if silhouette[worst] else "inside"}  # fmt: skip
+            "worst_region": "silhouette" if silhouette[worst] else "inside",
+            "beyond": float(np.mean(diff > 2 / 255)),
+            "back_faces": _back_faces(s_mesh, ids_mesh)}  # fmt: skip
+
+
+def _back_faces(scene, ids: np.ndarray) -> int:
+    """Camera rays whose first hit is a facet facing away from the camera.
+
+    The icosphere is closed and wound outwards, so a camera outside it sees only
+    front faces: a back face means the ray went through the near side, between
+    its facets (a crack at a shared edge or vertex).
+    """
+    tri = scene.objects[0].triangle_array()[ids[ids >= 0]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    eye = np.asarray(scene.camera.position, np.float64)
+    return int(np.sum(np.einsum("ij,ij->i", n, tri.mean(axis=1) - eye) > 0))
 
 
 def figure(wide: dict, zoom: dict, path: Path) -> Path:
@@ -124,7 +139,7 @@ def figure(wide: dict, zoom: dict, path: Path) -> Path:
         panels = (
             (np.clip(r["mesh"], 0, 1), f"icosphere level {LEVEL}, smooth ({label})"),
             (np.clip(r["sphere"], 0, 1), "analytic sphere"),
-            (r["diff"] / scale, f"|difference| ÷ {scale:.2g} (max channel)"),
+            (np.sqrt(r["diff"] / scale), f"√(|difference| ÷ {scale:.2g}), max channel"),
         )
         for ax, (img, title) in zip(axes[row], panels, strict=True):
             ax.imshow(img, cmap="magma" if img.ndim == 2 else None, vmin=0, vmax=1)
@@ -143,8 +158,9 @@ def table(results: dict) -> list[str]:
             out.append(f"| {view} | {precision} | {region} | {n} | {mx:.2e} ({mx * 255:.2f}/255) "
                        f"| {rms:.2e} |")  # fmt: skip
         y, x = r["worst"]
-        out.append(f"| {view} | {precision} | largest at pixel (x {x}, y {y}): {r['worst_region']} "
-                   "| | | |")  # fmt: skip
+        out.append(f"| {view} | {precision} | largest at pixel (x {x}, y {y}): "
+                   f"{r['worst_region']}; {r['beyond']:.4%} of pixels beyond 2/255; "
+                   f"{r['back_faces']} rays hit a back face | | | |")  # fmt: skip
     return out
 
 

@@ -97,6 +97,7 @@ def test_icosphere_picture_tiny(renderer, tmp_path):
     n, mx, rms = r["stats"]["inside"]
     assert n > 100 and 0 < rms <= mx
     assert r["stats"]["silhouette"][0] > 0
+    assert r["back_faces"] == 0  # a closed mesh seen from outside
     assert not np.isnan(r["mesh"]).any()
     png = icosphere_picture.figure(r, r, tmp_path / "ico.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
