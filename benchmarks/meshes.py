@@ -54,6 +54,7 @@ from kernels.meshresolve import mesh_arrays
 from kernels.pack import device_scene, pack_scene
 from kernels.reference import _camera_rays
 from kernels.scene import Mesh, SceneLimits, check_limits, parse_scene
+from kernels.scene_arrays import apply_transform, normal_transform
 
 ROOT = Path(__file__).resolve().parents[1]
 BIG = SceneLimits(max_primitives=50_000_000, max_vertices=50_000_000)
@@ -183,30 +184,32 @@ def _rows(fmt: str, a: np.ndarray) -> str:
     return ",\n".join(fmt.format(*r) for r in a.tolist())
 
 
+def _mesh2(mesh, texture: str) -> str:
+    """One mesh as POV-Ray's ``mesh2``: shared vertices (z negated), vertex normals if smooth."""
+    flip = np.array([1, 1, -1])
+    arr = mesh.arrays
+    faces = arr.faces[arr.kept]
+    text = [
+        f"mesh2 {{ vertex_vectors {{ {len(arr.vertices)},\n",
+        _rows("<{:.8g},{:.8g},{:.8g}>", apply_transform(mesh.transform, arr.vertices) * flip),
+    ]
+    if arr.normals is not None:
+        n = normal_transform(mesh.transform, arr.normals) * flip
+        text += [f"\n}} normal_vectors {{ {len(n)},\n", _rows("<{:.8g},{:.8g},{:.8g}>", n)]
+    text += [f"\n}} face_indices {{ {len(faces)},\n", _rows("<{},{},{}>", faces),
+             f"\n}} {texture} }}\n"]  # fmt: skip
+    return "".join(text)
+
+
 def mesh2_sdl(scene) -> str:
-    """POV-Ray SDL for a scene of one world mesh, as a ``mesh2`` (z negated, as povray.py)."""
+    """POV-Ray SDL for a scene of world meshes, each a ``mesh2`` (as povray.py maps scenes)."""
     with warnings.catch_warnings():  # the header's centre of no objects is only for suns
         warnings.simplefilter("ignore", RuntimeWarning)
-        head = povray.scene_to_pov(scene.model_copy(update={"objects": []}))
-    parts = [head]
+        parts = [povray.scene_to_pov(scene.model_copy(update={"objects": []}))]
+    shadow = "" if scene.render.shadows else " no_shadow"
     for i, mesh in enumerate(scene.objects):
-        arr = mesh.arrays
-        v = mesh.triangle_array().reshape(-1, 3) * [1, 1, -1]  # the kept faces' corners
-        faces = np.arange(len(v)).reshape(-1, 3)
-        if len(arr.kept) == len(arr.faces):  # share the vertices: a much smaller file
-            from kernels.scene_arrays import apply_transform
-
-            v = apply_transform(mesh.transform, arr.vertices) * [1, 1, -1]
-            faces = arr.faces
-        tex = povray._texture(scene.material(mesh.material))
-        shadow = "" if scene.render.shadows else " no_shadow"
-        parts.append(
-            f"#declare T{i} = {tex}\nmesh2 {{ vertex_vectors {{ {len(v)},\n"
-            + _rows("<{:.8g},{:.8g},{:.8g}>", v)
-            + f"\n}} face_indices {{ {len(faces)},\n"
-            + _rows("<{},{},{}>", faces)
-            + f"\n}} texture {{ T{i} }}{shadow} }}\n"
-        )
+        parts.append(f"#declare T{i} = {povray._texture(scene.material(mesh.material))}\n")
+        parts.append(_mesh2(mesh, f"texture {{ T{i} }}{shadow}"))
     return "".join(parts)
 
 
@@ -339,6 +342,15 @@ def formats_table(rows: list[dict]) -> list[str]:
     return out
 
 
+def instances_lines(one: dict, many: dict) -> list[str]:
+    """What N instances of a mesh cost against the mesh alone."""
+    mib = 2**20
+    return [f"{many['name']} ({many['triangles']:,} triangles) against {one['name']} alone: "
+            f"device arrays {many['device_bytes'] / mib:.1f} MiB vs {one['device_bytes'] / mib:.1f} "
+            f"MiB ({many['device_bytes'] / one['device_bytes']:.2f}×), BVH {_s(many['BVH'])} vs "
+            f"{_s(one['BVH'])}, kernel {_s(many['kernel'])} vs {_s(one['kernel'])}."]  # fmt: skip
+
+
 def _verdict(ok: bool) -> str:
     return "**PASS**" if ok else "**MISS**"
 
@@ -436,6 +448,7 @@ def run(args, renderer=None, log=print) -> str:
     lines += peers_table(icos + real[:1]) + [""]
     if args.service:
         lines += jobs_table(icos + real) + [""]
+    lines += instances_lines(icos[-1], real[1]) + [""]
     lines += ["| mesh | target | measured | |", "|---|---|---|---|"]
     for row in (icos[-1], real[0]):
         lines += targets(row)

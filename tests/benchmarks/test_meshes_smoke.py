@@ -62,15 +62,16 @@ def test_kernel_and_embree_agree_on_hits(renderer):
 
 
 @pytest.mark.skipif(shutil.which("povray") is None, reason="POV-Ray is not installed")
-def test_povray_mesh2_renders():
+@pytest.mark.parametrize("model", [mm.icosphere(2), mm.terrain(9, 5)], ids=lambda m: m.name)
+def test_povray_mesh2_renders(model):
     doc = mm.mesh_doc({}, width=32, height=18)
-    ico = mm.icosphere(2)
-    data = mm.mesh_files(ico, ("ply",))["ply"]
+    data = mm.mesh_files(model, ("ply",))["ply"]
     doc["objects"][0]["asset"] = meshes.asset_id(data)
     scene = meshes.resolved_scene(doc, data, "ply")
     sdl = meshes.mesh2_sdl(scene)
-    assert f"vertex_vectors {{ {len(ico.vertices)}," in sdl
-    assert f"face_indices {{ {ico.triangles}," in sdl
+    assert f"vertex_vectors {{ {len(model.vertices)}," in sdl
+    assert f"face_indices {{ {model.triangles}," in sdl
+    assert ("normal_vectors" in sdl) == (model.normals is not None)
     t = meshes.povray_time(scene)
     assert t["wall"] > 0 and t["trace"] >= 0 and t["parse"] >= 0
 
