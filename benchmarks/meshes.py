@@ -355,8 +355,8 @@ def _verdict(ok: bool) -> str:
     return "**PASS**" if ok else "**MISS**"
 
 
-def targets(row: dict) -> list[str]:
-    """The issue's targets for one 1.31 M-triangle row, PASS or MISS."""
+def targets(row: dict, formats: list[dict] = ()) -> list[str]:
+    """The issue's targets for one 1.31 M-triangle row (and its file formats), PASS or MISS."""
     n, out = row["triangles"], []
     if row.get("embree"):
         ratio = row["kernel"] / row["embree"]
@@ -391,6 +391,9 @@ def targets(row: dict) -> list[str]:
     for k in STAGES[: STAGES.index("BVH")]:
         us = row[k] / n * 1e6
         out.append((f"{k} ≤ 1 µs/triangle", f"{us:.2f} µs", us <= 1))
+    for f in formats:
+        us = f["read"] / f["triangles"] * 1e6
+        out.append((f"read {f['format']} ≤ 1 µs/triangle", f"{us:.2f} µs", us <= 1))
     return [f"| {row['name']} | {what} | {got} | {_verdict(ok)} |" for what, got, ok in out]
 
 
@@ -450,8 +453,7 @@ def run(args, renderer=None, log=print) -> str:
         lines += jobs_table(icos + real) + [""]
     lines += instances_lines(icos[-1], real[1]) + [""]
     lines += ["| mesh | target | measured | |", "|---|---|---|---|"]
-    for row in (icos[-1], real[0]):
-        lines += targets(row)
+    lines += targets(icos[-1]) + targets(real[0], formats)
     if args.plot:
         plot(icos, args.plot)
         lines += ["", f"Plot: `{os.path.relpath(args.plot, ROOT)}`."]

@@ -41,7 +41,7 @@ def test_tiny_run_fills_every_table(renderer, tmp_path):
     assert "| 2 × icosphere 3 | 2,560 |" in text
     for fmt in ("PLY", "OBJ", "GLB"):
         assert f"| {fmt} |" in text
-    assert text.count("**PASS**") + text.count("**MISS**") == 2 * 7
+    assert text.count("**PASS**") + text.count("**MISS**") == 2 * 7 + 3  # + 3 file formats
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
