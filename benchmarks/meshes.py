@@ -431,16 +431,16 @@ def run(args, renderer=None, log=print) -> str:
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
     icos = []
     for level in args.levels:
-        top = level == max(args.levels)
-        log(f"icosphere {level}")
-        icos.append(measure(renderer, mm.icosphere(level), args, pov=top or not args.quick,
-                            job=top and args.service))  # fmt: skip
-    log("terrain")
+        log(f"{time.perf_counter() - t0:5.0f} s: icosphere {level}")
+        icos.append(measure(renderer, mm.icosphere(level), args, pov=args.pov,
+                            job=level == max(args.levels) and args.service))  # fmt: skip
+    log(f"{time.perf_counter() - t0:5.0f} s: terrain")
     land = mm.terrain(*args.terrain)
-    formats = read_formats(land, args.runs)
-    real = [measure(renderer, land, args, camera=mm.TERRAIN_CAMERA, pov=args.pov_terrain,
-                    job=args.service)]  # fmt: skip
-    log("instances")
+    # OBJ text is the slow reader: once is enough for its row in a quick run
+    formats = read_formats(land, 1 if args.quick else args.runs)
+    real = [measure(renderer, land, args, camera=mm.TERRAIN_CAMERA, pov=args.pov,
+                    job=args.service and not args.quick)]  # fmt: skip
+    log(f"{time.perf_counter() - t0:5.0f} s: instances")
     real.append(measure(renderer, mm.icosphere(max(args.levels)), args, instances=args.instances,
                         embree=False))  # fmt: skip
     w, h = args.size
@@ -473,7 +473,11 @@ def write_docs(text: str, command: str) -> None:
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="levels 4, 6, 8; 3 runs; fewer peers")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="levels 4, 6, 8; 3 runs; no POV-Ray; the job of the icosphere only",
+    )
     ap.add_argument("--runs", type=int, help="runs a point (default 3 quick, 5 full)")
     ap.add_argument("--levels", type=int, nargs="+", help="icosphere levels (default 4..8)")
     ap.add_argument("--size", default="1920x1080")
@@ -487,7 +491,7 @@ def parse_args(argv=None):
     args.runs = args.runs or (3 if args.quick else 5)
     args.levels = args.levels or ([4, 6, 8] if args.quick else [4, 5, 6, 7, 8])
     args.size = tuple(int(x) for x in args.size.lower().split("x"))
-    args.pov_terrain = not args.quick and povray.available()
+    args.pov = not args.quick and povray.available()
     return args
 
 
