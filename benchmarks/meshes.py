@@ -1,6 +1,6 @@
 """Real scenes: meshes, stage by stage, against Embree and POV-Ray, and the targets.
 
-    python -m benchmarks.meshes --quick [--docs]   # about 5 minutes here: levels 4, 6, 8
+    python -m benchmarks.meshes --quick [--docs]   # under 6 minutes here: levels 4, 6, 8
     python -m benchmarks.meshes [--docs]           # every level 4..8, more runs, all peers
     python -m benchmarks.meshes --picture          # the icosphere picture of docs/accuracy.md
 
