@@ -13,7 +13,8 @@ Files (:class:`FileImageStore`)
 Layout (``<data_dir>/images/``)::
 
     images/<id[:2]>/<id>-<attempt>/master.exr    the render, float32 linear, written once
-    images/<id[:2]>/<id>-<attempt>/image.png     conversions, made on first request, cached
+    images/<id[:2]>/<id>-<attempt>/image.png     the job's format, written with the master;
+                                                 other formats made on first request, cached
 
 The image key is ``<job id>-<attempt>``: the job id is a uuid4 hex string and the
 attempt a positive integer, both checked against a pattern before any path is
@@ -22,16 +23,23 @@ directory, so a worker that lost its lease can never overwrite (or delete) the i
 of the attempt that replaced it.
 
 Files are written with :func:`kernels.files.atomic_write` (``once=True``): under a
-temporary name, fsynced, then hard-linked into place, which fails if the name
-exists: the master is written once and never replaced, and survives a crash.
+temporary name, then hard-linked into place, which fails if the name exists: the
+master is written once and never replaced. :meth:`FileImageStore.put` writes the
+master and the job's own format (``formats``, encoded from the float image in
+memory while the master is written, the same bytes a conversion would make) and
+fsyncs both files and their directories before it returns: the worker completes the
+job only after that, so a succeeded job always has its image on disk. A crash before
+then leaves an attempt directory no job points at, which the sweep removes as an
+orphan. Conversions made on request are caches (not fsynced; an empty one, which a
+crash can leave, is made again).
 
 The database (:class:`DatabaseImageStore`)
 ------------------------------------------
 The float master, EXR-encoded once, is a row of the ``images`` table (``bytea`` on
-PostgreSQL), inserted only while the attempt still holds its job (the job row is
+PostgreSQL; durable once committed), inserted only while the attempt still holds its job (the job row is
 share-locked meanwhile, so a reap cannot take the job up mid-insert; a stale attempt
-gets :class:`NotOwned`). The master, once read, and its conversions are cached per
-host under ``<data_dir>/image-cache/images/`` by a :class:`FileImageStore` (the same
+gets :class:`NotOwned`). The master, once read or written, and its conversions
+(``formats`` at ``put``) are cached per host under ``<data_dir>/image-cache/images/`` by a :class:`FileImageStore` (the same
 layout); :meth:`DatabaseImageStore.prune_cache` drops cached images the database no
 longer has.
 
@@ -50,6 +58,7 @@ import re
 import shutil
 import tempfile
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -60,7 +69,7 @@ from sqlalchemy.exc import IntegrityError
 from jobs.db import Database
 from jobs.schema import images as images_t
 from jobs.schema import jobs as jobs_t
-from kernels.files import atomic_write, fsync_dir
+from kernels.files import atomic_write, fsync_dir, fsync_file
 from kernels.formats import FORMATS, normalize_format
 
 __all__ = [
@@ -101,7 +110,9 @@ class ImageTooLarge(Exception):
 class ImageStore(Protocol):
     """What workers, the API and the sweep need of an image store."""
 
-    def put(self, job_id: str, attempt: int, image, metadata: dict) -> str: ...
+    def put(
+        self, job_id: str, attempt: int, image, metadata: dict, *, formats: tuple = ()
+    ) -> str: ...
     def get_bytes(self, image_key: str, format: str, *, max_pixels: int = ...) -> bytes: ...
     def exists(self, image_key: str) -> bool: ...
     def created(self, image_key: str) -> float | None: ...
@@ -140,12 +151,55 @@ def _database(store) -> Database:
     return store if isinstance(store, Database) else store.db
 
 
-def _write_master(path: Path, image, metadata: dict) -> None:
+def _carried(metadata: dict) -> dict:
+    """What a conversion keeps of the master's metadata, in the master's (sorted) order,
+    so an image encoded at ``put`` is the same file a conversion makes."""
+    return {k: metadata[k] for k in sorted(metadata) if k.startswith("brass:") or k in _CARRIED}
+
+
+def _extra_formats(formats) -> list[str]:
+    """The formats besides the master to encode at ``put``: normalised, once each."""
+    out: list[str] = []
+    for f in formats:
+        name = normalize_format(f)
+        if name != "exr" and name not in out:
+            out.append(name)
+    return out
+
+
+_encoder: ThreadPoolExecutor | None = None
+
+
+def _in_background(fn, *args) -> Future:
+    """Run ``fn`` on the encoder thread (OpenImageIO releases the GIL while it encodes)."""
+    global _encoder
+    if _encoder is None:
+        _encoder = ThreadPoolExecutor(1, thread_name_prefix="brass-encode")
+    return _encoder.submit(fn, *args)
+
+
+def _write_attempt(directory: Path, image, metadata: dict, formats: list[str]) -> None:
+    """The master and ``formats`` of one attempt into ``directory``, each created once
+    (FileExistsError if the master exists), then fsynced with the directory."""
     from kernels.image import write_image
 
-    atomic_write(
-        path, lambda tmp: write_image(tmp, image, format="exr", metadata=metadata), once=True
-    )
+    def encode(fmt: str) -> Path:
+        path = directory / f"image{FORMATS[fmt].extension}"
+        write_image(path, image, format=fmt, metadata=_carried(metadata), durable=False, once=True)
+        return path
+
+    master = directory / MASTER
+    pending = [_in_background(encode, fmt) for fmt in formats]
+    try:
+        write_image(master, image, format="exr", metadata=metadata, durable=False, once=True)
+    except BaseException:
+        for f in pending:  # wait for them; the master's error is the one to report
+            f.exception()
+        raise
+    written = [f.result() for f in pending]
+    for path in (master, *written):
+        fsync_file(path)
+    fsync_dir(directory)
 
 
 def _convert(master: Path, format: str, max_pixels: int) -> bytes:
@@ -191,15 +245,32 @@ class FileImageStore:
         job_id, _ = parse_image_key(key)
         return self.root / job_id[:2] / key
 
-    def put(self, job_id: str, attempt: int, image, metadata: dict) -> str:
-        """Write the float master of ``job_id``'s ``attempt`` once, as EXR; its key.
-        FileExistsError if it exists already."""
+    def put(self, job_id: str, attempt: int, image, metadata: dict, *, formats: tuple = ()) -> str:
+        """Write the float master of ``job_id``'s ``attempt`` once, as EXR, and the image
+        in each of ``formats`` (the job's format: its first fetch is then a file read);
+        its key. Durable when this returns. FileExistsError if it exists already."""
         key = image_key(job_id, attempt)
+        extra = _extra_formats(formats)
         directory = self._dir(key)
         directory.mkdir(parents=True, exist_ok=True)
         fsync_dir(directory.parent)
-        _write_master(directory / MASTER, image, metadata)
+        _write_attempt(directory, image, metadata, extra)
         return key
+
+    def cache_formats(self, image_key: str, image, metadata: dict, formats) -> None:
+        """Cache the master and ``formats`` of an image stored elsewhere (a database
+        store's host cache): not fsynced, no error if cached already."""
+        from kernels.image import write_image
+
+        directory = self._dir(image_key)
+        directory.mkdir(parents=True, exist_ok=True)
+        writes = [(MASTER, "exr", metadata)] + [
+            (f"image{FORMATS[f].extension}", f, _carried(metadata)) for f in formats
+        ]
+        for name, fmt, meta in writes:
+            with contextlib.suppress(FileExistsError):
+                write_image(directory / name, image, format=fmt, metadata=meta, durable=False,
+                            once=True)  # fmt: skip
 
     def put_master(self, image_key: str, data: bytes) -> None:
         """Cache an EXR master's bytes under ``image_key`` (a database store's cache);
@@ -236,7 +307,9 @@ class FileImageStore:
             return master.read_bytes()
         cached = master.with_name(f"image{FORMATS[format].extension}")
         with contextlib.suppress(FileNotFoundError):
-            return cached.read_bytes()
+            if data := cached.read_bytes():
+                return data
+            cached.unlink()  # an empty cache file (a crash before it reached the disk)
         data = _convert(master, format, max_pixels)  # FileNotFoundError if deleted
         try:
             atomic_write(cached, data, once=True, durable=False)
@@ -296,17 +369,23 @@ class DatabaseImageStore:
         self.db = _database(store)
         self.cache = FileImageStore(Path(data_dir) / "image-cache")
 
-    def put(self, job_id: str, attempt: int, image, metadata: dict) -> str:
+    def put(self, job_id: str, attempt: int, image, metadata: dict, *, formats: tuple = ()) -> str:
         """Store the float master of ``job_id``'s ``attempt`` once, as EXR, if that
-        attempt still holds the job; its key. FileExistsError if stored already."""
+        attempt still holds the job; its key. FileExistsError if stored already. With
+        ``formats`` (other than exr) the master and those go into this host's cache too
+        (best effort: the API of ``brass serve`` on this host then reads a file)."""
         from kernels.image import encode_image
 
         key = image_key(job_id, attempt)
+        extra = _extra_formats(formats)
         data = encode_image(image, "exr", metadata=metadata)
         try:
             self.db.run(lambda retrying: self._insert(key, job_id, attempt, data, retrying))
         except IntegrityError:
             raise FileExistsError(key) from None
+        if extra:
+            with contextlib.suppress(OSError):  # a cache that cannot be written: convert later
+                self.cache.cache_formats(key, image, metadata, extra)
         return key
 
     def _insert(self, key: str, job_id: str, attempt: int, data: bytes, retrying: bool) -> None:

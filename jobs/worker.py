@@ -277,7 +277,8 @@ class Worker:
         self._last_beat = monotonic_time
 
     def _store_result(self, claim: Claim, result) -> None:
-        """Store the image and complete the job; a storage fault defers it instead."""
+        """Store the image (the master and the job's format, durable) and then complete
+        the job; a storage fault defers it instead. ``store_seconds`` joins the stats."""
         job, attempt = claim.job, claim.attempt
         metadata = {
             "Software": "brass",
@@ -287,8 +288,11 @@ class Worker:
             "brass:device": str(result.stats.get("device", "")),
             "brass:kernel": str(result.stats.get("kernel", "")),
         }
+        t0 = time.perf_counter()
         try:
-            key = self.images.put(job.id, attempt, result.image, metadata)
+            key = self.images.put(
+                job.id, attempt, result.image, metadata, formats=(job.output_format,)
+            )
         except NotOwned:
             log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
             return
@@ -302,7 +306,8 @@ class Worker:
             log.exception("worker %s: job %s: cannot store the image", self.worker_id, job.id)
             self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
             return
-        if self.store.complete(job.id, attempt, stats=result.stats, image_key=key):
+        stats = {**result.stats, "store_seconds": time.perf_counter() - t0}
+        if self.store.complete(job.id, attempt, stats=stats, image_key=key):
             log.info(
                 "worker %s: job %s succeeded in %.3f s",
                 self.worker_id,

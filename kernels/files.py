@@ -24,7 +24,8 @@ def fsync_dir(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
-def _fsync_file(path: str) -> None:
+def fsync_file(path: str | os.PathLike) -> None:
+    """Make a file's contents durable (its name needs :func:`fsync_dir` too)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -59,7 +60,7 @@ def atomic_write(
         else:
             write(tmp)
         if durable:
-            _fsync_file(tmp)
+            fsync_file(tmp)
         if once:
             os.link(tmp, path)
         else:

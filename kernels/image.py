@@ -73,6 +73,17 @@ __all__ = [
 ]
 
 JPEG_QUALITY = 95
+# Chosen by `python -m benchmarks.latency --codecs` (docs/benchmarks.md, "Latency"):
+# EXR's RLE costs what no compression costs to encode (zip: up to 4x more on a
+# busy 1080p image) and still shrinks flat backgrounds (the seed: 25 -> 3 MB);
+# the lossy DWA codecs are out, the master keeps float32 exactly.
+EXR_COMPRESSION = "rle"
+# PNG at zlib level 3 without row filters: 2-4x faster than libpng's default
+# (level 6, adaptive filters) at 1.1-1.9x the size; pixels are the same.
+PNG_ZLIB_LEVEL = 3
+PNG_FILTER_NONE = 8  # libpng's PNG_FILTER_NONE
+# quantize() works in bands of this many pixels, so its float64 scratch stays in cache.
+_QUANTIZE_BAND = 1 << 16
 # No chroma subsampling: renders have sharp coloured edges (4:2:0 smears them).
 JPEG_SUBSAMPLING = "4:4:4"
 
@@ -104,15 +115,20 @@ def quantize(image: np.ndarray, mode: str = "round") -> np.ndarray:
     # clamp(v, 0, 1) * 255 equals min(255, 255 * v) for v >= 0, so both modes clamp
     # first (no overflow for huge values); clip keeps NaN, which becomes 0.
     # NOTE: float64, in place: 255 * a float32 is exact in float64, so the rounding
-    # is the real round(255 v); working in one buffer avoids a second full-size copy
-    v = image.astype(np.float64)
-    np.clip(v, 0.0, 1.0, out=v)
-    v *= 255.0
-    if mode == "round":
-        v += 0.5
-    np.floor(v, out=v)
-    np.nan_to_num(v, copy=False, nan=0.0)
-    return v.astype(np.uint8)
+    # is the real round(255 v); one band-sized buffer, never a full-size copy
+    out = np.empty(image.shape, dtype=np.uint8)
+    flat, flat_out = image.reshape(-1, 3), out.reshape(-1, 3)
+    for start in range(0, flat.shape[0], _QUANTIZE_BAND):
+        band = slice(start, start + _QUANTIZE_BAND)
+        v = flat[band].astype(np.float64)
+        np.clip(v, 0.0, 1.0, out=v)
+        v *= 255.0
+        if mode == "round":
+            v += 0.5
+        np.floor(v, out=v)
+        np.nan_to_num(v, copy=False, nan=0.0)
+        flat_out[band] = v
+    return out
 
 
 def _check_metadata(metadata: dict | None) -> dict:
@@ -191,7 +207,12 @@ def _write_file(path: str, image: np.ndarray, fmt: str, metadata: dict, quantiza
         if fmt == "png" and not isinstance(value, str):
             value = str(value)  # PNG text chunks hold strings only
         spec.attribute(key, value)
-    if fmt == "jpg":
+    if fmt == "exr":
+        spec.attribute("compression", EXR_COMPRESSION)
+    elif fmt == "png":
+        spec.attribute("png:compressionLevel", PNG_ZLIB_LEVEL)
+        spec.attribute("png:filter", PNG_FILTER_NONE)
+    elif fmt == "jpg":
         spec.attribute("Compression", f"jpeg:{JPEG_QUALITY}")
         spec.attribute("jpeg:subsampling", JPEG_SUBSAMPLING)
 
@@ -216,12 +237,16 @@ def write_image(
     format: str | None = None,
     metadata: dict | None = None,
     quantization: str = "round",
+    durable: bool = True,
+    once: bool = False,
 ) -> None:
     """Write ``image`` (float (H, W, 3), linear) to ``path`` atomically.
 
     ``format`` defaults to the one ``path``'s extension names. ``quantization``
     ("round" or "truncate") applies to 8-bit formats only. See the module docstring
-    for which metadata each format keeps.
+    for which metadata each format keeps. ``durable`` and ``once`` are
+    :func:`kernels.files.atomic_write`'s (a caller that fsyncs several files itself
+    passes ``durable=False``).
     """
     path = os.fspath(path)
     fmt = normalize_format(format) if format is not None else format_from_path(path)
@@ -235,6 +260,8 @@ def write_image(
         path,
         lambda tmp: _write_file(tmp, image, fmt, metadata, quantization),
         suffix=FORMATS[fmt].extension,
+        durable=durable,
+        once=once,
     )
 
 

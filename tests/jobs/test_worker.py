@@ -153,8 +153,8 @@ def test_a_job_taken_up_meanwhile_keeps_the_other_attempts_result(
     worker = make_worker(live_store, images, renderer)
     real_put = images.put
 
-    def put_then_lose_the_lease(job_id, attempt, image, metadata):
-        key = real_put(job_id, attempt, image, metadata)
+    def put_then_lose_the_lease(job_id, attempt, image, metadata, **kw):
+        key = real_put(job_id, attempt, image, metadata, **kw)
         live_store.cancel(job_id)  # stands for "another attempt took it"
         return key
 
