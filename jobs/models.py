@@ -131,3 +131,5 @@ class WorkerRecord:
     """active, lost (silent for longer than its lease) or stopped (cleanly)."""
     problem: str | None = None
     """Why the worker is unhealthy (e.g. its storage is not writable); None if healthy."""
+    prewarm: dict | None = None
+    """Its prewarm (:mod:`jobs.prewarm`): state, variants, seconds; None before it starts."""

@@ -27,6 +27,7 @@ __all__ = [
     "images",
     "jobs",
     "metadata",
+    "program_binaries",
     "workers",
 ]
 
@@ -138,6 +139,8 @@ workers = sa.Table(
     sa.Column("state", sa.String(16), nullable=False),
     # why the worker is unhealthy (its storage is not writable); None when healthy.
     sa.Column("problem", sa.Text),
+    # its prewarm (jobs.prewarm): {"state", "variants", "seconds"}; None before it starts.
+    sa.Column("prewarm", sa.JSON),
     sa.CheckConstraint(
         "state IN (" + ", ".join(f"'{s}'" for s in WORKER_STATES) + ")", name="ck_workers_state"
     ),
@@ -183,4 +186,19 @@ asset_chunks = sa.Table(
     ),
     sa.Column("seq", sa.Integer, primary_key=True, autoincrement=False),
     sa.Column("bytes", sa.LargeBinary, nullable=False),
+)
+
+# Compiled OpenCL programs (jobs.binaries), one row per device, driver, source and
+# options (``key`` hashes them); ``sha256`` is checked before a binary is loaded.
+program_binaries = sa.Table(
+    "program_binaries",
+    metadata,
+    sa.Column("key", sa.String(64), primary_key=True),
+    sa.Column("device", sa.String(255), nullable=False),
+    sa.Column("driver", sa.Text, nullable=False),
+    sa.Column("source_sha256", sa.String(64), nullable=False),
+    sa.Column("options", sa.Text, nullable=False),
+    sa.Column("binary", sa.LargeBinary, nullable=False),
+    sa.Column("sha256", sa.String(64), nullable=False),
+    sa.Column("created", UTCDateTime, nullable=False),
 )

@@ -49,6 +49,7 @@ from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
 from jobs.images import ImageStore, NotOwned
 from jobs.models import Claim
+from jobs.prewarm import start_prewarm
 from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
@@ -81,6 +82,7 @@ class Worker:
     ``sweep_seconds``. ``renderer``: use this one instead of opening ``device``.
     ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
     worker looks for work it was not told about (default ``max(2, poll_seconds)``).
+    ``prewarm_variants``, ``max_program_binary_bytes``: :mod:`jobs.prewarm`.
     """
 
     def __init__(
@@ -103,11 +105,17 @@ class Worker:
         storage_backoff_seconds: float = 1.0,
         max_storage_backoff_seconds: float = 300.0,
         assets: AssetStore | None = None,
+        prewarm_variants: int = 0,
+        max_program_binary_bytes: int = 0,
     ):
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
         self.store = store
         self.images = images
+        # Latency (jobs.prewarm): variants readied at start; 0 bytes: no shared binaries.
+        self.prewarm_variants = prewarm_variants
+        self.max_program_binary_bytes = max_program_binary_bytes
+        self.prewarm = None
         self.assets = assets
         self.worker_id = worker_id or _default_worker_id()
         self.device = device
@@ -360,6 +368,7 @@ class Worker:
         restore = self._install_signal_handlers()
         try:
             self.renderer  # noqa: B018 - fail fast without a device
+            self.prewarm = start_prewarm(self, lambda: self._registered)
             log.info("worker %s: ready", self.worker_id)
             errors = 0
             while not self.stopping:

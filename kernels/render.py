@@ -116,13 +116,13 @@ class Renderer:
         packed = pack_scene(scene, camera_relative=robust)
         feats = features or scene_features(scene, robust=robust)
         try:
-            program, built = build_program(self.context, feats, extra_options=extra_options)
+            program, origin = build_program(self.context, feats, extra_options=extra_options)
         except cl.Error as exc:
             raise RenderError(f"kernel build failed: {exc}") from exc
         except RuntimeError as exc:
             raise RenderError(str(exc)) from exc
         real = np.float64 if feats.fp64 else np.float32
-        return feats, program, built, device_scene(packed, real, bvh=feats.packet)
+        return feats, program, origin, device_scene(packed, real, bvh=feats.packet)
 
     def primary_hits(self, scene: Scene, *, robust: bool = True,
                      features: Features | None = None) -> np.ndarray:  # fmt: skip
@@ -273,7 +273,8 @@ class Renderer:
             "build_seconds": t_built - t_start - dev.bvh_seconds,
             "bvh_seconds": dev.bvh_seconds,
             "kernel_seconds": t_end - t_built,
-            "program_built": built,
+            "program_built": built == "built",
+            "program": built,  # kernels.program.ORIGINS
             "rays": rays,
             "mrays_per_s": rays / seconds / 1e6 if seconds > 0 else 0.0,
             "device": self.device_name,

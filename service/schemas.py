@@ -21,6 +21,7 @@ __all__ = [
     "JobList",
     "JobOut",
     "JobStats",
+    "PrewarmOut",
     "ProblemOut",
     "WorkerList",
     "WorkerOut",
@@ -47,6 +48,14 @@ class JobStats(BaseModel):
     bvh_seconds: float | None = Field(None, description="BVH build")
     kernel_seconds: float | None = Field(None, description="the kernel's tiles and the read-back")
     program_built: bool | None = Field(None, description="this render compiled its program")
+    program: Literal["memory", "disk", "store", "built"] | None = Field(
+        None,
+        description="where its program came from: this process, this host's binary, "
+        "the job store's (another host built it), or compiled",
+    )
+    store_seconds: float | None = Field(
+        None, description="storing the image (master and the job's format, durable)"
+    )
     rays: int | None = Field(None, description="camera rays: width × height × samples_per_pixel")
     mrays_per_s: float | None = Field(None, description="rays / render_seconds / 10⁶")
     device: str | None = Field(None, description="the OpenCL device")
@@ -108,6 +117,14 @@ class JobList(BaseModel):
     next: str | None = Field(description="pass as ?cursor= for the next page; null on the last")
 
 
+class PrewarmOut(BaseModel):
+    """A worker's prewarm of the kernel variants it will likely need (jobs.prewarm)."""
+
+    state: Literal["running", "done", "failed"]
+    variants: int = Field(description="variants ready so far")
+    seconds: float = Field(description="time since the prewarm started")
+
+
 class WorkerOut(BaseModel):
     """A render worker process, as the registry knows it."""
 
@@ -122,6 +139,7 @@ class WorkerOut(BaseModel):
     problem: str | None = Field(description="why it is unhealthy (its storage), if it is")
     current_job: str | None = Field(description="the job it is rendering, if any")
     jobs_done: int = Field(description="jobs it has rendered to success")
+    prewarm: PrewarmOut | None = Field(None, description="none before its prewarm starts")
     started_at: str
     last_heartbeat: str
 

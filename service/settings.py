@@ -129,6 +129,15 @@ class Settings(BaseSettings):
         300.0, description="the longest a job waits after storage faults"
     )
 
+    # --- latency (jobs.prewarm, jobs.binaries)
+    prewarm_variants: Annotated[int, Field(ge=0)] = Field(
+        4, description="kernel variants a starting worker readies in the background (0: none)"
+    )
+    max_program_binary_bytes: Annotated[int, Field(ge=0)] = Field(
+        16 * MiB,
+        description="largest compiled program shared through the job store (0: share none)",
+    )
+
     # --- limits
     max_body_bytes: Annotated[int, Field(ge=1)] = Field(
         16 * MiB, description="largest scene document accepted (413 beyond)"
@@ -264,6 +273,8 @@ class Settings(BaseSettings):
             "shutdown_grace": self.shutdown_grace_seconds,
             "storage_backoff_seconds": self.storage_backoff_seconds,
             "max_storage_backoff_seconds": self.max_storage_backoff_seconds,
+            "prewarm_variants": self.prewarm_variants,
+            "max_program_binary_bytes": self.max_program_binary_bytes,
         }
 
     def worker_environment(self) -> dict[str, str]:
