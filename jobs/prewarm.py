@@ -44,7 +44,13 @@ TINY = (16, 8)
 
 _SEED = {
     "version": 1,
-    "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov_y": 45},
+    "camera": {
+        "position": [0, 0, 5],
+        "look_at": [0, 0, 0],
+        "fov_y": 45,
+        "width": TINY[0],
+        "height": TINY[1],
+    },  # fmt: skip
     "ambient_light": [1, 1, 1],
     "lights": [{"type": "point", "position": [-5, 5, 5]}],
     "objects": [{"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "brass"}],
@@ -119,6 +125,21 @@ class Prewarm:
         self.limits = limits
         self.state = {"state": "running", "variants": 0, "seconds": 0.0}
         self.done = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, registered) -> None:
+        self._thread = threading.Thread(
+            target=self.run, args=(registered,), name=f"prewarm-{self.worker_id}", daemon=True
+        )
+        self._thread.start()
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Stop after the variant in hand and wait for it: a process must not exit while
+        the thread is inside the OpenCL driver (that aborts it)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
 
     def _report(self, **changes) -> None:
         self.state = {**self.state, **changes}
@@ -138,7 +159,7 @@ class Prewarm:
         from kernels.render import Renderer
 
         t0 = time.perf_counter()
-        while not registered() and time.perf_counter() - t0 < 30:
+        while not registered() and not self._stop.is_set() and time.perf_counter() - t0 < 30:
             time.sleep(0.02)
         try:
             self._report()
@@ -148,13 +169,18 @@ class Prewarm:
                 scenes = pick_scenes(SEED_SCENES, self.variants)
             renderer = Renderer(self.device)
             for i, scene in enumerate(scenes, 1):
+                if self._stop.is_set():
+                    break
                 result = renderer.render(_tiny(scene))
                 log.info(
                     "worker %s: prewarmed %s (%s)",
                     self.worker_id, result.stats["kernel"], result.stats["program"],
                 )  # fmt: skip
                 self._report(variants=i, seconds=round(time.perf_counter() - t0, 3))
-            self._report(state="done", seconds=round(time.perf_counter() - t0, 3))
+            state = (
+                "failed" if self._stop.is_set() and self.state["variants"] < len(scenes) else "done"
+            )
+            self._report(state=state, seconds=round(time.perf_counter() - t0, 3))
         except Exception:
             log.exception("worker %s: prewarm failed", self.worker_id)
             self._report(state="failed", seconds=round(time.perf_counter() - t0, 3))
@@ -174,7 +200,5 @@ def start_prewarm(worker, registered) -> Prewarm | None:
         worker.store, worker.worker_id, worker.renderer.device, worker.prewarm_variants,
         worker.limits,
     )  # fmt: skip
-    threading.Thread(
-        target=prewarm.run, args=(registered,), name=f"prewarm-{worker.worker_id}", daemon=True
-    ).start()
+    prewarm.start(registered)
     return prewarm

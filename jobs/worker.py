@@ -388,6 +388,8 @@ class Worker:
                     self._wait_for_work()
         finally:
             restore()
+            if self.prewarm is not None:
+                self.prewarm.close()
             if self._registered:
                 try:
                     self.store.worker_stopped(self.worker_id)

@@ -53,9 +53,6 @@ class JobStats(BaseModel):
         description="where its program came from: this process, this host's binary, "
         "the job store's (another host built it), or compiled",
     )
-    store_seconds: float | None = Field(
-        None, description="storing the image (master and the job's format, durable)"
-    )
     rays: int | None = Field(None, description="camera rays: width × height × samples_per_pixel")
     mrays_per_s: float | None = Field(None, description="rays / render_seconds / 10⁶")
     device: str | None = Field(None, description="the OpenCL device")

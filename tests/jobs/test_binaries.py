@@ -122,3 +122,59 @@ def test_one_process_builds_another_loads_it_and_a_corrupted_row_is_rebuilt(stor
         assert run_child(store_url, tmp_path, "d")[0] == "store"
     finally:
         store.close()
+
+
+# --- prewarm
+
+
+def test_pick_scenes_takes_the_most_used_variants_first():
+    from jobs.prewarm import SEED_SCENES, pick_scenes
+
+    seed, shadows, floor = SEED_SCENES
+    docs = [shadows, floor, floor, {}, {"version": 1}, shadows, floor, seed]
+    picked = pick_scenes(docs, 2)
+    assert [len(s.objects) for s in picked] == [2, 1]  # floor (3 uses), then shadows (2)
+    assert picked[1].render.shadows is True
+    assert len(pick_scenes(docs, 10)) == 3  # the bad documents are skipped
+
+
+def test_a_starting_worker_prewarms_and_reports_it(store_url, images, renderer, tmp_path,
+                                                    monkeypatch):  # fmt: skip
+    import threading
+
+    from jobs.prewarm import SEED_SCENES
+    from jobs.worker import Worker
+    from kernels.program import use_binary_store
+    from service.schemas import WorkerOut
+    from tests.jobs.helpers import submit, wait_for
+
+    monkeypatch.setenv("POCL_CACHE_DIR", str(tmp_path / "pocl"))  # nothing built on this host
+    store = JobStore(store_url)
+    worker = Worker(store, images, renderer=renderer, worker_id="w-prewarm", poll_seconds=0.05,
+                    prewarm_variants=2, max_program_binary_bytes=1 << 24)  # fmt: skip
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run_forever, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        done = wait_for(
+            lambda: [w for w in store.workers() if w.prewarm and w.prewarm["state"] != "running"],
+            timeout=120,
+        )
+        (done,) = done
+        assert done.prewarm["state"] == "done" and done.prewarm["variants"] == 2
+        out = WorkerOut.from_record(done).prewarm
+        assert out.state == "done" and out.variants == 2 and out.seconds > 0
+        assert len(ProgramBinaries(store).keys()) == 2  # shared for the other hosts
+
+        doc = {**SEED_SCENES[0], "camera": {**SEED_SCENES[0]["camera"], "width": 32,
+                                            "height": 24}}  # fmt: skip
+        job = submit(store, doc)
+        finished = wait_for(lambda: (j := store.get(job.id)).status.value == "succeeded" and j,
+                            timeout=60)  # fmt: skip
+        assert finished.stats["program"] in ("disk", "memory")  # not compiled again
+        assert finished.stats["store_seconds"] > 0
+    finally:
+        stop.set()
+        thread.join(60)
+        use_binary_store(None)
+        store.close()
