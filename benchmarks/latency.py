@@ -10,7 +10,9 @@ Sections (each printed as a markdown table; results in docs/benchmarks.md, "Late
    format.
 3. ``warm``: a real ``python -m service serve`` (SQLite in a temporary directory,
    uvicorn on 127.0.0.1, one worker): POST → PNG bytes of the 1080p seed, ``--jobs``
-   jobs one after another, median and p95, with a breakdown from the job's times.
+   jobs one after another, median and p95, with a breakdown from the job's times;
+   with ``--baseline DIR`` (a ``git archive`` of another commit) its server too, the
+   two alternating job by job.
 4. ``fresh``: the first job after a ``brass worker`` starts on a host whose PoCL cache
    is empty (a fresh ``POCL_CACHE_DIR``), without and with the binary that another
    worker stored in the job store, prewarm off (the binary's effect alone) and on.
@@ -20,11 +22,14 @@ Sections (each printed as a markdown table; results in docs/benchmarks.md, "Late
     python -m benchmarks.latency                 # everything (a few minutes here)
     python -m benchmarks.latency --only codecs,store
     python -m benchmarks.latency --jobs 20 --quick
+    git archive main | tar -x -C /tmp/main-copy   # a baseline to alternate with
+    python -m benchmarks.latency --only warm --baseline /tmp/main-copy
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -37,6 +42,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks import service_overhead  # noqa: E402
 from benchmarks.service_overhead import Server, _time, p95  # noqa: E402
 
 SECTIONS = ("codecs", "store", "warm", "fresh", "cli")
@@ -168,31 +174,59 @@ def _breakdown(job: dict) -> dict:
     }
 
 
-def warm(tmp: Path, jobs: int, client_poll: float) -> str:
-    body = seed_body()
-    server = Server(tmp / "warm", 1, 0.1)
+@contextlib.contextmanager
+def _serving(repo: Path | None, data_dir: Path):
+    """A ``Server`` (benchmarks.service_overhead) run from ``repo`` (a copy of another
+    commit, for a baseline in the same run), or from this checkout."""
+    saved = service_overhead.REPO
+    service_overhead.REPO = repo or saved
     try:
-        for _ in range(3):  # warm-up: the build of this variant, first connections
-            server.round_trip(body, client_poll)
-        totals, parts = [], []
-        for _ in range(jobs):
-            t0 = time.perf_counter()
-            job = server.wait(server.submit(body), client_poll)
-            t1 = time.perf_counter()
-            server.image(job)
-            t2 = time.perf_counter()
-            totals.append(t2 - t0)
-            parts.append({**_breakdown(job), "GET image": t2 - t1})
+        server = Server(data_dir, 1, 0.1)
+    finally:
+        service_overhead.REPO = saved
+    try:
+        yield server
     finally:
         server.close()
-    rows = [("POST → PNG bytes", f"{statistics.median(totals) * 1e3:.0f}",
-             f"{p95(totals) * 1e3:.0f}")]  # fmt: skip
-    for name in parts[0]:
-        values = [p[name] for p in parts]
-        rows.append((name, f"{statistics.median(values) * 1e3:.1f}",
-                     f"{p95(values) * 1e3:.1f}"))  # fmt: skip
-    return f"{jobs} jobs, 1 worker, client poll {client_poll * 1e3:g} ms\n\n" + table(
-        ("1080p seed, warm worker", "median ms", "p95 ms"), rows
+
+
+def _one_job(server: Server, body: bytes, client_poll: float) -> tuple[float, dict]:
+    t0 = time.perf_counter()
+    job = server.wait(server.submit(body), client_poll)
+    t1 = time.perf_counter()
+    server.image(job)
+    t2 = time.perf_counter()
+    return t2 - t0, {**_breakdown(job), "GET image": t2 - t1}
+
+
+def warm(tmp: Path, jobs: int, client_poll: float, baseline: Path | None) -> str:
+    """``jobs`` jobs one after another on this checkout's server and, with
+    ``baseline``, on that one's too, alternating job by job."""
+    body = seed_body()
+    names = ["this checkout"] + ([f"baseline {baseline.name}"] if baseline else [])
+    with contextlib.ExitStack() as stack:
+        servers = [stack.enter_context(_serving(None, tmp / "warm"))]
+        if baseline:
+            servers.append(stack.enter_context(_serving(baseline, tmp / "warm-base")))
+        for server in servers:  # warm-up: the build of this variant, first connections
+            for _ in range(3):
+                server.round_trip(body, client_poll)
+        results: list[list] = [[] for _ in servers]
+        for _ in range(jobs):
+            for server, out in zip(servers, results, strict=True):
+                out.append(_one_job(server, body, client_poll))
+    header = ["1080p seed, warm worker"]
+    for name in names:
+        header += [f"{name}: median ms", "p95 ms"]
+    rows = []
+    for part in ["POST → PNG bytes", *results[0][0][1]]:
+        row = [part]
+        for out in results:
+            values = [t if part == "POST → PNG bytes" else p[part] for t, p in out]
+            row += [f"{statistics.median(values) * 1e3:.1f}", f"{p95(values) * 1e3:.1f}"]
+        rows.append(tuple(row))
+    return f"{jobs} jobs each, 1 worker each, client poll {client_poll * 1e3:g} ms\n\n" + table(
+        tuple(header), rows
     )
 
 
@@ -270,6 +304,11 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=50, help="jobs on the warm worker")
     parser.add_argument("--client-poll", type=float, default=0.002, help="seconds")
     parser.add_argument("--quick", action="store_true", help="fewer images and repeats")
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        help="a copy of another commit (git archive) to alternate with in the warm section",
+    )
     args = parser.parse_args()
     only = args.only.split(",")
     with tempfile.TemporaryDirectory(prefix="brass-latency-") as tmp:
@@ -281,7 +320,7 @@ def main() -> int:
             elif section == "store":
                 out = store(tmp, args.quick)
             elif section == "warm":
-                out = warm(tmp, args.jobs, args.client_poll)
+                out = warm(tmp, args.jobs, args.client_poll, args.baseline)
             elif section == "fresh":
                 out = fresh(tmp, 1920, 1080)
             elif section == "cli":
