@@ -281,12 +281,12 @@ def fresh(tmp: Path, width: int, height: int) -> str:
             total, stats, prewarm = _first_job(server, data_dir, tmp / f"pocl-{i}", body,
                                                **settings)  # fmt: skip
             rows.append((name, f"{total * 1e3:.0f}", f"{stats['render_seconds'] * 1e3:.0f}",
-                         stats["program"],
+                         f"{stats['build_seconds'] * 1e3:.0f}", stats["program"],
                          f"{prewarm['seconds']:.2f} s" if prewarm else "off"))  # fmt: skip
     finally:
         server.close()
     return table((f"first job, {width}×{height} seed, empty PoCL cache", "POST → PNG ms",
-                  "render ms", "program", "prewarm"), rows)  # fmt: skip
+                  "render ms", "of which program + packing ms", "program", "prewarm"), rows)  # fmt: skip
 
 
 def cli(quick: bool) -> str:
