@@ -23,7 +23,8 @@ def list_workers(
     limit: Annotated[int, Query(ge=1, le=500, description="at most this many")] = 100,
 ):
     """Every worker process on this job store, on any host, most recently started first:
-    host, pid, device, state, current job, jobs done and last heartbeat. A worker
-    silent for longer than its lease is ``lost`` (its job is taken up again)."""
+    host, pid, device, state, current job, jobs done, its prewarm and last heartbeat.
+    A worker silent for longer than its lease is ``lost`` (its job is taken up
+    again)."""
     workers = store.workers(state=state, limit=limit)
     return WorkerList(workers=[WorkerOut.from_record(w) for w in workers])
