@@ -36,12 +36,13 @@ crash can leave, is made again).
 The database (:class:`DatabaseImageStore`)
 ------------------------------------------
 The float master, EXR-encoded once, is a row of the ``images`` table (``bytea`` on
-PostgreSQL; durable once committed), inserted only while the attempt still holds its job (the job row is
-share-locked meanwhile, so a reap cannot take the job up mid-insert; a stale attempt
-gets :class:`NotOwned`). The master, once read or written, and its conversions
-(``formats`` at ``put``) are cached per host under ``<data_dir>/image-cache/images/`` by a :class:`FileImageStore` (the same
-layout); :meth:`DatabaseImageStore.prune_cache` drops cached images the database no
-longer has.
+PostgreSQL; durable once committed), inserted only while the attempt still holds its
+job (the job row is share-locked meanwhile, so a reap cannot take the job up
+mid-insert; a stale attempt gets :class:`NotOwned`). The master, once read or
+written, and its conversions (``formats`` at ``put``) are cached per host under
+``<data_dir>/image-cache/images/`` by a :class:`FileImageStore` (the same layout);
+:meth:`DatabaseImageStore.prune_cache` drops cached images the database no longer
+has.
 
 Conversions
 -----------
@@ -257,20 +258,17 @@ class FileImageStore:
         _write_attempt(directory, image, metadata, extra)
         return key
 
-    def cache_formats(self, image_key: str, image, metadata: dict, formats) -> None:
-        """Cache the master and ``formats`` of an image stored elsewhere (a database
-        store's host cache): not fsynced, no error if cached already."""
+    def cache_format(self, image_key: str, image, metadata: dict, format: str) -> None:
+        """Cache ``image`` in ``format`` under ``image_key`` (a database store's cache,
+        next to the master it caches): not fsynced; no error if cached already."""
         from kernels.image import write_image
 
         directory = self._dir(image_key)
         directory.mkdir(parents=True, exist_ok=True)
-        writes = [(MASTER, "exr", metadata)] + [
-            (f"image{FORMATS[f].extension}", f, _carried(metadata)) for f in formats
-        ]
-        for name, fmt, meta in writes:
-            with contextlib.suppress(FileExistsError):
-                write_image(directory / name, image, format=fmt, metadata=meta, durable=False,
-                            once=True)  # fmt: skip
+        path = directory / f"image{FORMATS[format].extension}"
+        with contextlib.suppress(FileExistsError):
+            write_image(path, image, format=format, metadata=_carried(metadata), durable=False,
+                        once=True)  # fmt: skip
 
     def put_master(self, image_key: str, data: bytes) -> None:
         """Cache an EXR master's bytes under ``image_key`` (a database store's cache);
@@ -378,14 +376,19 @@ class DatabaseImageStore:
 
         key = image_key(job_id, attempt)
         extra = _extra_formats(formats)
-        data = encode_image(image, "exr", metadata=metadata)
+        # Encoded on the encoder thread meanwhile; a copy cached for a key that is then
+        # not stored (NotOwned) is dropped by prune_cache.
+        pending = [_in_background(self.cache.cache_format, key, image, metadata, f) for f in extra]
         try:
+            data = encode_image(image, "exr", metadata=metadata)
             self.db.run(lambda retrying: self._insert(key, job_id, attempt, data, retrying))
         except IntegrityError:
             raise FileExistsError(key) from None
-        if extra:
+        finally:
+            cached = [f.exception() is None for f in pending]  # a cache: its errors are not ours
+        if extra and all(cached):
             with contextlib.suppress(OSError):  # a cache that cannot be written: convert later
-                self.cache.cache_formats(key, image, metadata, extra)
+                self.cache.put_master(key, data)
         return key
 
     def _insert(self, key: str, job_id: str, attempt: int, data: bytes, retrying: bool) -> None:
