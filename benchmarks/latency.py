@@ -90,6 +90,14 @@ def _encode(path: str, pixels, attributes: dict, plugin: str, kind: str) -> None
         raise RuntimeError(oiio.geterror())
 
 
+def _quantize_whole(image):
+    """``quantize`` as it was: one float64 copy of the whole image."""
+    import numpy as np
+
+    v = np.clip(image.astype(np.float64), 0.0, 1.0) * 255.0
+    return np.nan_to_num(np.floor(v + 0.5), nan=0.0).astype(np.uint8)
+
+
 def codecs(tmp: Path, quick: bool) -> str:
     from kernels.image import quantize
 
@@ -101,7 +109,14 @@ def codecs(tmp: Path, quick: bool) -> str:
             t, _ = best(lambda p=path, i=image, a=attrs: _encode(p, i, a, "openexr", "float"))
             rows.append((name, f"EXR {comp}", f"{os.path.getsize(path) / 1e6:.2f}",
                          f"{t * 1e3:.0f}"))  # fmt: skip
-        pixels = quantize(image)
+        t_whole, _ = best(lambda i=image: _quantize_whole(i))
+        t_bands, pixels = best(lambda i=image: quantize(i))
+        rows.append(
+            (name, "quantize: the whole array in float64 (before)", "", f"{t_whole * 1e3:.0f}")
+        )
+        rows.append(
+            (name, "quantize: in bands (kernels.image.quantize)", "", f"{t_bands * 1e3:.0f}")
+        )
         for level, filt in ((6, None), (1, 8), (3, 8), (6, 8), (9, None)):
             attrs = {"png:compressionLevel": level} | ({} if filt is None else {"png:filter": filt})
             path = str(tmp / "c.png")

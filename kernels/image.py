@@ -73,13 +73,13 @@ __all__ = [
 ]
 
 JPEG_QUALITY = 95
-# Chosen by `python -m benchmarks.latency --codecs` (docs/benchmarks.md, "Latency"):
-# EXR's RLE costs what no compression costs to encode (zip: up to 4x more on a
-# busy 1080p image) and still shrinks flat backgrounds (the seed: 25 -> 3 MB);
-# the lossy DWA codecs are out, the master keeps float32 exactly.
+# Chosen by `python -m benchmarks.latency --only codecs` (the table is in
+# docs/benchmarks.md, "Latency"): EXR's RLE encodes about as fast as no compression
+# and still shrinks flat backgrounds, where zip and piz cost several times more on a
+# busy image; the lossy DWA codecs are out (the master keeps float32 exactly).
 EXR_COMPRESSION = "rle"
-# PNG at zlib level 3 without row filters: 2-4x faster than libpng's default
-# (level 6, adaptive filters) at 1.1-1.9x the size; pixels are the same.
+# PNG at a low zlib level without row filters: several times faster than libpng's
+# default (level 6, adaptive filters) for at most twice the size; the same pixels.
 PNG_ZLIB_LEVEL = 3
 PNG_FILTER_NONE = 8  # libpng's PNG_FILTER_NONE
 # quantize() works in bands of this many pixels, so its float64 scratch stays in cache.
