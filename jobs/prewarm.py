@@ -5,7 +5,9 @@ program binaries through the job store (:mod:`jobs.binaries`) and starts a daemo
 thread that, for each of the ``variants`` kernel variants most used by the last
 :data:`RECENT_JOBS` succeeded jobs (or :data:`SEED_SCENES` on a store without any),
 gets its program (from the disk, the store, or by building it) and renders the job's
-scene once at :data:`TINY` pixels, which runs the work-group function once.
+scene once at :data:`TINY` pixels, which runs the work-group function once. Before
+that it encodes a tiny image as EXR and PNG, which loads OpenImageIO and its plugins
+(about 0.15 s here) before the first job's image needs them.
 
 The thread has an OpenCL context of its own on the worker's device, so the worker's
 context stays single-threaded (``Renderer`` is not thread-safe) and a claim never
@@ -113,6 +115,16 @@ def _tiny(scene: Scene) -> Scene:
     )
 
 
+def _load_encoders() -> None:
+    import numpy as np
+
+    from kernels.image import encode_image
+
+    tiny = np.zeros((TINY[1], TINY[0], 3), np.float32)
+    for fmt in ("exr", "png"):
+        encode_image(tiny, fmt)
+
+
 class Prewarm:
     """The prewarm of one worker (see the module docstring); :meth:`run` is the body of
     its thread, :attr:`state` what it reports."""
@@ -163,6 +175,7 @@ class Prewarm:
             time.sleep(0.02)
         try:
             self._report()
+            _load_encoders()
             scenes = pick_scenes(_recent_scenes(self.store, RECENT_JOBS), self.variants,
                                  self.limits)  # fmt: skip
             if not scenes:
