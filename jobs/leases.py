@@ -33,6 +33,7 @@ from sqlalchemy.engine import Connection
 from jobs.db import Database
 from jobs.models import Claim, ClaimRecord, JobStatus
 from jobs.registry import alive, claim_worker, mark_lost, worker_done
+from jobs.routing import claimable_clause
 from jobs.rows import JOB_COLUMNS, job_from_row, record
 from jobs.schema import claims as claims_t
 from jobs.schema import jobs as jobs_t
@@ -80,13 +81,16 @@ class Leases:
     def __init__(self, db: Database):
         self.db = db
 
-    def claim(self, worker_id: str, lease_seconds: float) -> Claim | None:
-        """Take the next queued job (highest priority, then oldest) with a lease of
-        ``lease_seconds``; None when the queue is empty. Expired leases are reaped
+    def claim(
+        self, worker_id: str, lease_seconds: float, *, tags: tuple[str, ...] = ()
+    ) -> Claim | None:
+        """Take the next queued job (highest priority, then oldest) that a worker
+        carrying ``tags`` may run (:func:`jobs.routing.claimable_clause`) with a lease
+        of ``lease_seconds``; None when there is none. Expired leases are reaped
         first, in the same transaction."""
-        return self.db.run(lambda _: self._claim(worker_id, lease_seconds))
+        return self.db.run(lambda _: self._claim(worker_id, lease_seconds, tags))
 
-    def _claim(self, worker_id: str, lease_seconds: float) -> Claim | None:
+    def _claim(self, worker_id: str, lease_seconds: float, tags=()) -> Claim | None:
         with self.db.write() as conn:
             now = self.db.now(conn)
             self._reap(conn, now)
@@ -96,6 +100,7 @@ class Leases:
                     .where(
                         jobs_t.c.status == _Q,
                         sa.or_(jobs_t.c.not_before.is_(None), jobs_t.c.not_before <= now),
+                        claimable_clause(tags),
                     )
                     .order_by(jobs_t.c.priority.desc(), jobs_t.c.seq)
                     .limit(1)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from enum import StrEnum
 
@@ -15,6 +15,7 @@ __all__ = [
     "Job",
     "JobNotFound",
     "JobStatus",
+    "NoFrames",
     "QueueFull",
     "WorkerRecord",
     "FINISHED",
@@ -46,6 +47,10 @@ class JobNotFound(Exception):
 
 class InvalidTransition(Exception):
     """The job's state does not allow the operation (e.g. cancelling a finished job)."""
+
+
+class NoFrames(InvalidTransition):
+    """A retry of only the failed frames (``?frames=failed``) of a job that has none."""
 
 
 class InvalidCursor(ValueError):
@@ -88,6 +93,11 @@ class Job:
     worker_id: str | None
     image_key: str | None
     expired: bool
+    # farm controls (jobs.routing)
+    name: str | None = None
+    labels: dict[str, str] = field(default_factory=dict)
+    requires: tuple[str, ...] = ()
+    """The tags a worker must carry to run the job."""
 
     @property
     def finished(self) -> bool:
@@ -131,3 +141,5 @@ class WorkerRecord:
     """active, lost (silent for longer than its lease) or stopped (cleanly)."""
     problem: str | None = None
     """Why the worker is unhealthy (e.g. its storage is not writable); None if healthy."""
+    tags: tuple[str, ...] = ()
+    """Its tags (jobs.routing): it runs only jobs that require none beyond these."""

@@ -16,9 +16,12 @@ import binascii
 import contextlib
 import re
 import uuid
+from collections.abc import Iterable, Mapping
+from datetime import datetime
 
 import sqlalchemy as sa
 
+from jobs import routing
 from jobs.db import Database
 from jobs.leases import end_claim
 from jobs.models import (
@@ -29,6 +32,7 @@ from jobs.models import (
     Job,
     JobNotFound,
     JobStatus,
+    NoFrames,
     QueueFull,
 )
 from jobs.registry import worker_done
@@ -71,6 +75,46 @@ def _replay(job: Job, body_sha256: str) -> Job:
     return job
 
 
+RETRYABLE = (JobStatus.FAILED.value, JobStatus.CANCELLED.value)
+_RETRIED = {
+    "status": _Q,
+    "error": None,
+    "stats": None,
+    "progress": 0.0,
+    "started_at": None,
+    "finished_at": None,
+    "worker_id": None,
+    "lease_expires_at": None,
+    "heartbeat_at": None,
+    "not_before": None,
+    "image_key": None,
+    "expired": False,
+}
+"""A retried job's values: as if just submitted, its id, scene and claims log kept."""
+
+
+def _lock_status(conn, job_id: str) -> str:
+    """Lock the job's row (waiting for other writers) and read its status;
+    :class:`JobNotFound` if there is none."""
+    status = conn.execute(
+        sa.select(jobs_t.c.status).where(jobs_t.c.id == job_id).with_for_update()
+    ).scalar()
+    if status is None:
+        raise JobNotFound(job_id)
+    return status
+
+
+def _farm_filters(stmt, labels, created_after, created_before):
+    """``list``'s label and creation-time filters (each None: no filter)."""
+    if labels:
+        stmt = stmt.where(routing.label_clause(labels))
+    if created_after is not None:
+        stmt = stmt.where(jobs_t.c.created_at > created_after)
+    if created_before is not None:
+        stmt = stmt.where(jobs_t.c.created_at < created_before)
+    return stmt
+
+
 _QUEUED = sa.select(sa.func.count()).select_from(jobs_t).where(jobs_t.c.status == _Q)
 
 
@@ -88,11 +132,16 @@ class JobQueue:
         body_sha256: str,
         max_attempts: int = 3,
         max_queue: int | None = None,
+        name: str | None = None,
+        labels: Mapping[str, str] | None = None,
+        requires: Iterable[str] = (),
     ) -> tuple[Job, bool]:
         """Queue a job; ``(job, created)``. With an ``idempotency_key`` already used:
         the same ``body_sha256`` returns that job (``created`` False), another one
         raises :class:`IdempotencyConflict`. With ``max_queue``: :class:`QueueFull`
-        when that many jobs are queued already (checked after the key)."""
+        when that many jobs are queued already (checked after the key). ``name``,
+        ``labels`` and ``requires`` (the tags a worker needs) as :mod:`jobs.routing`
+        checks them."""
         if max_attempts < 1:
             raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
         job_id = uuid.uuid4().hex
@@ -109,6 +158,7 @@ class JobQueue:
             "idempotency_key": idempotency_key,
             "body_sha256": body_sha256,
             "expired": False,
+            **routing.job_columns(name, labels, requires),
         }
 
         def insert(retrying: bool) -> tuple[Job, bool]:
@@ -148,12 +198,17 @@ class JobQueue:
         limit: int = 50,
         cursor: str | None = None,
         include_scene: bool = True,
+        labels: Mapping[str, str] | None = None,
+        created_after: datetime | None = None,
+        created_before: datetime | None = None,
     ) -> tuple[list[Job], str | None]:
         """Newest first; ``(jobs, next_cursor)``, the cursor None on the last page.
 
         The cursor is opaque (base64url of the position after the page's last job);
         a bad one raises :class:`InvalidCursor` (a ``ValueError``). With
         ``include_scene=False`` the scenes are not loaded and ``Job.scene`` is ``{}``.
+        ``labels``: only jobs carrying every one; ``created_after`` /
+        ``created_before``: only jobs created after / before (exclusive) these times.
         """
         if limit < 1:
             raise ValueError(f"limit must be >= 1, got {limit}")
@@ -165,6 +220,7 @@ class JobQueue:
             stmt = stmt.where(jobs_t.c.status == JobStatus(status).value)
         if cursor is not None:
             stmt = stmt.where(jobs_t.c.seq < decode_cursor(cursor))
+        stmt = _farm_filters(stmt, labels, created_after, created_before)
         rows = self.db.all(stmt)
         page = rows[:limit]
         next_cursor = encode_cursor(page[-1].seq) if len(rows) > limit else None
@@ -202,6 +258,59 @@ class JobQueue:
             if row.status == _R:
                 end_claim(conn, job_id, row.attempts, "cancelled", now)
                 worker_done(conn, job_id, row.attempts, succeeded=False)
+            return get_job(conn, job_id)
+
+    def set_priority(self, job_id: str, priority: int) -> Job:
+        """Change a queued or running job's priority (the same again changes nothing);
+        :class:`InvalidTransition` for a finished job."""
+        return self.db.run(lambda _: self._set_priority(job_id, int(priority)))
+
+    def _set_priority(self, job_id: str, priority: int) -> Job:
+        with self.db.write() as conn:
+            status = _lock_status(conn, job_id)
+            if JobStatus(status) in FINISHED:
+                raise InvalidTransition(
+                    f"job {job_id} is {status}; only a queued or running job's priority "
+                    "can be changed"
+                )
+            conn.execute(jobs_t.update().where(jobs_t.c.id == job_id).values(priority=priority))
+            return get_job(conn, job_id)
+
+    def retry(self, job_id: str, *, frames_only: bool = False, max_attempts: int = 3) -> Job:
+        """failed or cancelled -> queued, with a fresh budget of ``max_attempts`` lost
+        claims (``attempts`` goes on counting: it is the claims' fencing token). The
+        error, stats, times and image key are cleared (such a job has no image; a master
+        left by a fenced-out attempt is an orphan for ``sweep_images``).
+        :class:`InvalidTransition` in any other state. ``frames_only`` (only the failed
+        frames again) raises :class:`NoFrames`: this store's jobs have none yet."""
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
+        return self.db.run(
+            lambda retrying: self._retry(job_id, frames_only, max_attempts, retrying)
+        )
+
+    def _retry(self, job_id: str, frames_only: bool, max_attempts: int, retrying: bool) -> Job:
+        with self.db.write() as conn:
+            status = _lock_status(conn, job_id)
+            if retrying and status == _Q:
+                return get_job(conn, job_id)  # our first try did commit
+            if status not in RETRYABLE:
+                raise InvalidTransition(
+                    f"job {job_id} is {status}; only a failed or cancelled job can be retried"
+                )
+            if frames_only:
+                raise NoFrames(
+                    f"job {job_id} has no frames: retry the whole job (without ?frames=failed)"
+                )
+            conn.execute(
+                jobs_t.update()
+                .where(jobs_t.c.id == job_id)
+                .values(
+                    max_attempts=jobs_t.c.attempts - jobs_t.c.releases + max_attempts,
+                    **_RETRIED,
+                )
+            )
+            self.db.backend.notify_submitted(conn)
             return get_job(conn, job_id)
 
     def queue_depth(self) -> int:

@@ -20,6 +20,7 @@ from sqlalchemy.engine import Connection
 
 from jobs.db import Database
 from jobs.models import WorkerRecord
+from jobs.routing import decode_tags, encode_tags, live_tag_sets
 from jobs.rows import record
 from jobs.schema import claims as claims_t
 from jobs.schema import workers as workers_t
@@ -90,9 +91,12 @@ class Registry:
         device: str | None = None,
         host: str | None = None,
         pid: int | None = None,
+        tags: tuple[str, ...] = (),
     ) -> None:
-        """Add (or revive) ``worker_id`` in the registry, ``active``."""
+        """Add (or revive) ``worker_id`` in the registry, ``active``, carrying ``tags``
+        (valid ones: :func:`jobs.routing.parse_tags`)."""
         row = {
+            "tags": encode_tags(tags),
             "host": host or socket.gethostname(),
             "pid": os.getpid() if pid is None else pid,
             "device": device,
@@ -163,6 +167,16 @@ class Registry:
         now, rows = self.db.run(read)
         return [_worker_record(r, now) for r in rows]
 
+    def live_tags(self) -> list[tuple[str, ...]]:
+        """The tag sets of the live workers (each set once): what
+        :func:`jobs.routing.waiting_reason` is asked against."""
+
+        def read(_):
+            with self.db.read() as conn:
+                return live_tag_sets(conn, self.db.now(conn))
+
+        return self.db.run(read)
+
     def forget_workers(self, older_than_seconds: float) -> int:
         """Delete lost and stopped workers not heard from for ``older_than_seconds``."""
 
@@ -192,6 +206,7 @@ def _workers_query(state: str | None, limit: int, now: datetime) -> sa.Select:
 
 
 def _worker_record(r, now: datetime) -> WorkerRecord:
+    tags = decode_tags(r.tags)
     if r.state == "active" and r.lease_expires_at < now:  # silent: lost, not yet reaped
-        return record(WorkerRecord, r, current_job=None, state="lost")
-    return record(WorkerRecord, r)
+        return record(WorkerRecord, r, current_job=None, state="lost", tags=tags)
+    return record(WorkerRecord, r, tags=tags)

@@ -8,6 +8,7 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
 from jobs.models import Job, JobNotFound, JobStatus
+from jobs.routing import decode_tags
 from jobs.schema import jobs as jobs_t
 
 __all__ = ["JOB_COLUMNS", "get_job", "job_from_row", "record"]
@@ -31,6 +32,8 @@ def job_from_row(row) -> Job:
         status=JobStatus(m["status"]),
         scene=m.get("scene", {}),  # not loaded by list(include_scene=False)
         expired=bool(m["expired"]),
+        labels=m.get("labels") or {},
+        requires=decode_tags(m.get("requires")),
     )
 
 

@@ -94,6 +94,11 @@ jobs = sa.Table(
     sa.Column("expired", sa.Boolean, nullable=False, server_default=sa.false()),
     # not claimable before this (a job handed back after a storage fault, backing off).
     sa.Column("not_before", UTCDateTime),
+    # farm controls (jobs.routing): a name, key=value labels, the tags a worker needs
+    # (",a,b," sorted; "" for none).
+    sa.Column("name", sa.String(200)),
+    sa.Column("labels", sa.JSON),
+    sa.Column("requires", sa.String(600), nullable=False, server_default=""),
     sa.CheckConstraint(_status_check, name="ck_jobs_status"),
     sa.UniqueConstraint("id", name="uq_jobs_id"),
     sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),
@@ -138,6 +143,8 @@ workers = sa.Table(
     sa.Column("state", sa.String(16), nullable=False),
     # why the worker is unhealthy (its storage is not writable); None when healthy.
     sa.Column("problem", sa.Text),
+    # the worker's tags (jobs.routing: ",a,b," sorted; "" for none).
+    sa.Column("tags", sa.String(600), nullable=False, server_default=""),
     sa.CheckConstraint(
         "state IN (" + ", ".join(f"'{s}'" for s in WORKER_STATES) + ")", name="ck_workers_state"
     ),

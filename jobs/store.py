@@ -115,6 +115,8 @@ class JobStore:
     cancel = _forward("queue", JobQueue, "cancel")
     queue_depth = _forward("queue", JobQueue, "queue_depth")
     counts = _forward("queue", JobQueue, "counts")
+    set_priority = _forward("queue", JobQueue, "set_priority")  # farm controls
+    retry = _forward("queue", JobQueue, "retry")
     # the worker side
     claim = _forward("leases", Leases, "claim")
     owns = _forward("leases", Leases, "owns")
@@ -133,3 +135,4 @@ class JobStore:
     worker_problem = _forward("registry", Registry, "worker_problem")
     workers = _forward("registry", Registry, "workers")
     forget_workers = _forward("registry", Registry, "forget_workers")
+    live_tags = _forward("registry", Registry, "live_tags")

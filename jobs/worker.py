@@ -49,6 +49,7 @@ from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
 from jobs.images import ImageStore, NotOwned
 from jobs.models import Claim
+from jobs.routing import device_tags, parse_tags
 from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
@@ -81,6 +82,8 @@ class Worker:
     ``sweep_seconds``. ``renderer``: use this one instead of opening ``device``.
     ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
     worker looks for work it was not told about (default ``max(2, poll_seconds)``).
+    ``tags``: it claims only jobs that require no tag beyond these and its device's
+    (:mod:`jobs.routing`).
     """
 
     def __init__(
@@ -103,6 +106,7 @@ class Worker:
         storage_backoff_seconds: float = 1.0,
         max_storage_backoff_seconds: float = 300.0,
         assets: AssetStore | None = None,
+        tags: tuple[str, ...] | str = (),
     ):
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
@@ -110,6 +114,7 @@ class Worker:
         self.images = images
         self.assets = assets
         self.worker_id = worker_id or _default_worker_id()
+        self.tags = parse_tags(tags)  # farm controls: plus its device's, once opened
         self.device = device
         self.lease_seconds = float(lease_seconds)
         self.poll_seconds = float(poll_seconds)
@@ -152,6 +157,11 @@ class Worker:
             log.info("worker %s: OpenCL device %s", self.worker_id, self._renderer.device_name)
         return self._renderer
 
+    @property
+    def claim_tags(self) -> tuple[str, ...]:
+        """The worker's tags and its device's (``fp64``: jobs.routing.device_tags)."""
+        return tuple(sorted({*self.tags, *device_tags(getattr(self.renderer, "device", None))}))
+
     def _reset_renderer(self) -> None:
         """After a failed render: open a fresh context for the next job."""
         if self._own_renderer:
@@ -187,7 +197,7 @@ class Worker:
         renderer = self.renderer  # open the device before taking a job
         if not self._storage.ok():
             return False
-        claim = self.store.claim(self.worker_id, self.lease_seconds)
+        claim = self.store.claim(self.worker_id, self.lease_seconds, tags=self.claim_tags)
         if claim is None:
             return False
         self._last_beat = time.monotonic()
@@ -389,6 +399,7 @@ class Worker:
                 self.worker_id,
                 lease_seconds=self.lease_seconds,
                 device=self.renderer.device_name,
+                tags=self.claim_tags,
             )
             self._registered = True
             self._last_beat = time.monotonic()

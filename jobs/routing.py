@@ -1,0 +1,187 @@
+"""Which worker may run which job: tags, requirements, names and labels.
+
+A worker carries *tags* (``brass worker --tags fp64,big``, plus ``fp64`` when its
+OpenCL device has ``cl_khr_fp64``); a job may *require* tags (``?requires=fp64``). A
+worker claims only jobs whose every required tag is among its own
+(:func:`claimable_clause`). A queued job that no live worker can run says so
+(:func:`waiting_reason`): the API shows it as the job's ``waiting``.
+
+Storage: a tag set is one string, the tags sorted, deduplicated and each followed and
+preceded by a comma (``",big,fp64,"``; the empty set is ``""``). Tags cannot hold a
+comma (:data:`TAG`), so "every tag of the job is among the worker's" is, in plain SQL
+on SQLite and PostgreSQL alike: removing each of the worker's tags (``",t,"`` ->
+``","``) from the job's string leaves ``","``. The tags are bound parameters, never
+SQL text.
+
+Labels are ``key=value`` pairs (a JSON object column); names are free text up to
+:data:`MAX_NAME` characters. The limits below bound what a submission may store.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Mapping
+from datetime import datetime
+
+import sqlalchemy as sa
+
+from jobs.schema import jobs as jobs_t
+from jobs.schema import workers as workers_t
+
+__all__ = [
+    "FP64",
+    "MAX_LABELS",
+    "MAX_NAME",
+    "MAX_TAGS",
+    "check_name",
+    "claimable_clause",
+    "device_tags",
+    "encode_tags",
+    "job_columns",
+    "decode_tags",
+    "label_clause",
+    "live_tag_sets",
+    "parse_labels",
+    "parse_tags",
+    "waiting_reason",
+]
+
+TAG = re.compile(r"[a-z0-9][a-z0-9_.-]{0,31}")
+"""A tag (and a label key): lowercase letters, digits, ``_ . -``; 1 to 32 characters."""
+LABEL_VALUE = re.compile(r"[A-Za-z0-9_.:/@+-]{0,64}")
+"""A label value: up to 64 of letters, digits and ``_ . : / @ + -`` (no comma, no space)."""
+MAX_TAGS = 16
+MAX_LABELS = 16
+MAX_NAME = 200
+FP64 = "fp64"
+"""The tag a worker adds by itself when its device computes in double precision."""
+
+
+def parse_tags(values: str | Iterable[str] | None, *, what: str = "tags") -> tuple[str, ...]:
+    """Comma-separated tags (a string, or several) as a sorted tuple without repeats;
+    ``ValueError`` naming the bad tag and the rule."""
+    if values is None:
+        return ()
+    if isinstance(values, str):
+        values = [values]
+    tags = {t.strip() for v in values for t in v.split(",") if t.strip()}
+    for t in sorted(tags):
+        if not TAG.fullmatch(t):
+            raise ValueError(
+                f"{what}: {t[:40]!r} is not a tag: use 1 to 32 of a-z 0-9 _ . - "
+                "(starting with a letter or digit)"
+            )
+    if len(tags) > MAX_TAGS:
+        raise ValueError(f"{what}: {len(tags)} tags, at most {MAX_TAGS}")
+    return tuple(sorted(tags))
+
+
+def encode_tags(tags: Iterable[str]) -> str:
+    """The stored form of a (valid) tag set: ``",a,b,"``, or ``""`` for none."""
+    tags = sorted(set(tags))
+    return f",{','.join(tags)}," if tags else ""
+
+
+def decode_tags(stored: str | None) -> tuple[str, ...]:
+    return tuple(t for t in (stored or "").split(",") if t)
+
+
+def claimable_clause(worker_tags: Iterable[str]) -> sa.ColumnElement[bool]:
+    """The jobs a worker carrying ``worker_tags`` may run: those whose every required
+    tag is among them (a job requiring nothing: any worker). ``worker_tags`` must be
+    valid tags (:func:`parse_tags`)."""
+    requires = jobs_t.c.requires
+    rest = requires
+    for tag in sorted(set(worker_tags)):
+        rest = sa.func.replace(rest, sa.literal(f",{tag},"), sa.literal(","))
+    if rest is requires:
+        return requires == ""
+    return sa.or_(requires == "", rest == ",")
+
+
+def device_tags(device) -> tuple[str, ...]:
+    """The tags a worker adds for its OpenCL device (a ``pyopencl.Device``): ``fp64``
+    when the device has ``cl_khr_fp64``."""
+    extensions = getattr(device, "extensions", "") or ""
+    return (FP64,) if "cl_khr_fp64" in extensions.split() else ()
+
+
+def parse_labels(pairs: str | Iterable[str] | None, *, what: str = "labels") -> dict[str, str]:
+    """``k=v`` pairs (comma-separated, in one string or several) as a dict; a key given
+    twice keeps its last value. ``ValueError`` naming the bad pair and the rule."""
+    if pairs is None:
+        return {}
+    if isinstance(pairs, str):
+        pairs = [pairs]
+    out: dict[str, str] = {}
+    for pair in (p.strip() for v in pairs for p in v.split(",")):
+        if not pair:
+            continue
+        key, eq, value = pair.partition("=")
+        if not eq or not TAG.fullmatch(key):
+            raise ValueError(
+                f"{what}: {pair[:40]!r} is not key=value with a key of 1 to 32 of "
+                "a-z 0-9 _ . - (e.g. shot=sq010)"
+            )
+        if not LABEL_VALUE.fullmatch(value):
+            raise ValueError(
+                f"{what}: the value of {key!r} may have up to 64 of A-Z a-z 0-9 _ . : / @ + -"
+            )
+        out[key] = value
+    if len(out) > MAX_LABELS:
+        raise ValueError(f"{what}: {len(out)} labels, at most {MAX_LABELS}")
+    return out
+
+
+def check_name(name: str | None, *, what: str = "name") -> str | None:
+    """A job's name: any text up to MAX_NAME characters without control characters."""
+    if name is None:
+        return None
+    if len(name) > MAX_NAME:
+        raise ValueError(f"{what}: {len(name)} characters, at most {MAX_NAME}")
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        raise ValueError(f"{what}: control characters (newlines, tabs, ...) are not allowed")
+    return name
+
+
+def job_columns(
+    name: str | None, labels: Mapping[str, str] | None, requires: Iterable[str]
+) -> dict:
+    """A new job row's farm columns (valid values: :func:`check_name`,
+    :func:`parse_labels`, :func:`parse_tags`)."""
+    return {"name": name, "labels": dict(labels or {}), "requires": encode_tags(requires)}
+
+
+def label_clause(labels: Mapping[str, str]) -> sa.ColumnElement[bool]:
+    """Jobs carrying every ``key=value`` of ``labels`` (valid ones: :func:`parse_labels`)."""
+    return sa.and_(
+        sa.true(), *(jobs_t.c.labels[k].as_string() == v for k, v in sorted(labels.items()))
+    )
+
+
+def live_tag_sets(conn, now: datetime) -> list[tuple[str, ...]]:
+    """The tag sets of the workers alive at ``now`` (``active``, their lease not run
+    out), each set once."""
+    rows = conn.execute(
+        sa.select(workers_t.c.tags)
+        .where(workers_t.c.state == "active", workers_t.c.lease_expires_at >= now)
+        .distinct()
+    ).scalars()
+    return [decode_tags(s) for s in rows]
+
+
+def waiting_reason(requires: Iterable[str], live: Iterable[Iterable[str]]) -> str | None:
+    """Why no live worker can run a job requiring ``requires`` (``live``: their tag
+    sets), or None if one can."""
+    live = [set(tags) for tags in live]
+    needed = set(requires)
+    if not live:
+        return "no live worker on this server: start one (brass worker, or brass serve --workers N)"
+    if any(needed <= tags for tags in live):
+        return None
+    missing = min((needed - tags for tags in live), key=lambda m: (len(m), sorted(m)))
+    return (
+        f"no live worker carries tag(s) {', '.join(sorted(missing))} "
+        f"(the job requires {', '.join(sorted(needed))}): start one with "
+        f"brass worker --tags {','.join(sorted(needed))}"
+    )
