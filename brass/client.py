@@ -25,8 +25,9 @@ import json
 import os
 import re
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -151,11 +152,26 @@ class Job:
         :class:`~brass.Conflict` if it had already finished."""
         return self._update(self.client._request("DELETE", self.info.links.self))
 
-    def retry(self) -> Job:
+    def retry(self, *, failed_frames: bool = False) -> Job:
         """Queue a failed or cancelled job again (``POST /v1/jobs/{id}/retry``, api.md
-        revision 2). :class:`~brass.Unsupported` where the server lacks the route,
+        revision 2); with ``failed_frames`` only its failed frames.
+        :class:`~brass.Unsupported` where the server lacks the route,
         :class:`~brass.Conflict` for a job in another state."""
-        return self._update(self.client._post_retry(self))
+        return self._update(self.client._post_retry(self, failed_frames))
+
+    def set_priority(self, priority: int) -> Job:
+        """Change a queued or running job's priority (``PATCH /v1/jobs/{id}``);
+        :class:`~brass.Conflict` once it has finished."""
+        body = json.dumps({"priority": int(priority)}).encode()
+        headers = {"Content-Type": "application/json"}
+        return self._update(
+            self.client._request("PATCH", self.info.links.self, content=body, headers=headers)
+        )
+
+    @property
+    def waiting(self) -> str | None:
+        """Why no live worker can run this queued job (as last fetched), or None."""
+        return self.info.waiting.reason if self.info.waiting else None
 
 
 @dataclass
@@ -218,17 +234,21 @@ class Client:
         idempotency_key: str | None = None,
         overrides: Mapping[str, Any] | None = None,
         base_dir: str | os.PathLike | None = None,
+        name: str | None = None,
+        labels: Mapping[str, str] | None = None,
+        requires: Iterable[str] = (),
     ) -> Job:
         """Submit a scene: a path, JSON bytes, a dict or a :class:`brass.Scene`.
 
         ``overrides`` sets fields by path first (``{"camera.width": 320}``). Each mesh
         ``file`` is uploaded (:meth:`upload`) from ``base_dir`` (default: a path
         scene's folder) and replaced by its asset id. The server validates the scene:
-        :class:`~brass.SceneRejected` lists each bad field."""
+        :class:`~brass.SceneRejected` lists each bad field. ``name``, ``labels`` and
+        ``requires`` (tags a worker must carry) are the farm controls'."""
         headers = {"Content-Type": "application/json"}
         if idempotency_key:
             headers["Idempotency-Key"] = idempotency_key
-        params = {"priority": priority} if priority else None
+        params = _farm_params(priority, name, labels, requires)
         body = _scene_body(scene, overrides)
         if base_dir is None and isinstance(scene, str | os.PathLike):
             base_dir = Path(scene).parent
@@ -288,23 +308,39 @@ class Client:
         return Job(self, self._job_info(job_id))
 
     def jobs(
-        self, *, status: str | None = None, limit: int = 50, cursor: str | None = None
+        self,
+        *,
+        status: str | None = None,
+        limit: int = 50,
+        cursor: str | None = None,
+        label: Mapping[str, str] | None = None,
+        created_after: datetime | None = None,
+        created_before: datetime | None = None,
     ) -> JobPage:
-        """One page of jobs, newest first, optionally only those in ``status``."""
+        """One page of jobs, newest first, optionally only those in ``status``, with
+        every ``key=value`` of ``label``, created after / before these (aware) times."""
         params: dict[str, Any] = {"limit": limit}
         if status:
             params["status"] = status
         if cursor:
             params["cursor"] = cursor
+        if label:
+            params["label"] = [f"{k}={v}" for k, v in label.items()]
+        for key, when in (("created_after", created_after), ("created_before", created_before)):
+            if when is not None:
+                params[key] = when.isoformat()
         page = self._request("GET", "/v1/jobs", params=params).json()
         jobs = [Job(self, JobOut.model_validate(j)) for j in page["jobs"]]
         return JobPage(jobs, page.get("next"))
 
-    def iter_jobs(self, *, status: str | None = None, page_size: int = 100) -> Iterator[Job]:
-        """Every job, newest first, following the pages' cursors."""
+    def iter_jobs(
+        self, *, status: str | None = None, page_size: int = 100, **filters
+    ) -> Iterator[Job]:
+        """Every job, newest first, following the pages' cursors (``filters``: those of
+        :meth:`jobs`)."""
         cursor = None
         while True:
-            page = self.jobs(status=status, limit=page_size, cursor=cursor)
+            page = self.jobs(status=status, limit=page_size, cursor=cursor, **filters)
             yield from page.jobs
             if not page.next:
                 return
@@ -328,8 +364,9 @@ class Client:
             raise ValueError(f"{job_id!r} is not a job id")
         return JobOut.model_validate(self._request("GET", f"/v1/jobs/{job_id}").json())
 
-    def _post_retry(self, job: Job) -> httpx.Response:
-        response = self._send("POST", f"{job.info.links.self}/retry")
+    def _post_retry(self, job: Job, failed_frames: bool = False) -> httpx.Response:
+        params = {"frames": "failed"} if failed_frames else None
+        response = self._send("POST", f"{job.info.links.self}/retry", params=params)
         if response.status_code == 405 or (
             response.status_code == 404 and self._exists(job.id)
         ):  # the job is there, so the 404 is the route's
@@ -361,6 +398,18 @@ class Client:
                 return response
             time.sleep(pause)
             backoff = min(backoff * 2, 10.0)
+
+
+def _farm_params(priority: int, name, labels, requires) -> dict[str, Any] | None:
+    """Submit's query parameters (none at their defaults)."""
+    params: dict[str, Any] = {"priority": priority} if priority else {}
+    if name is not None:
+        params["name"] = name
+    if labels:
+        params["labels"] = [f"{k}={v}" for k, v in labels.items()]
+    if requires := [requires] if isinstance(requires, str) else list(requires):
+        params["requires"] = requires
+    return params or None
 
 
 def _inside(root: Path, name: str) -> Path:

@@ -66,8 +66,13 @@ class RoutePaths(Protocol):
     def url_path_for(self, name: str, /, **path_params: str) -> str: ...
 
 
+class Waiting(BaseModel):
+    reason: str = Field(description="why no live worker can run the job, and what to start")
+
+
 class JobOut(BaseModel):
-    """A job, as shared/spec/api.md shows it."""
+    """A job, as shared/spec/api.md shows it. The farm controls' fields (``name``,
+    ``labels``, ``requires``, ``waiting``) are sent only when the job has them."""
 
     id: str
     status: JobStatus
@@ -80,12 +85,25 @@ class JobOut(BaseModel):
     error: str | None
     stats: JobStats | None
     links: JobLinks
+    # farm controls (docs/service.md "Farm controls")
+    name: str | None = Field(None, description="the name given at submission")
+    labels: dict[str, str] | None = Field(None, description="the key=value labels")
+    requires: list[str] | None = Field(None, description="tags a worker must carry to run it")
+    waiting: Waiting | None = Field(
+        None, description="a queued job that no live worker can run: why (absent otherwise)"
+    )
 
     @classmethod
-    def from_job(cls, job: Job, paths: RoutePaths) -> JobOut:
+    def from_job(cls, job: Job, paths: RoutePaths, *, waiting: str | None = None) -> JobOut:
         """The job's JSON; its links are the paths of the ``get_job`` and
-        ``get_image`` routes of ``paths`` (the app, or a router that holds them)."""
+        ``get_image`` routes of ``paths`` (the app, or a router that holds them);
+        ``waiting``: why no live worker can run it (:func:`jobs.routing.waiting_reason`)."""
+        farm = {"name": job.name, "labels": job.labels, "requires": list(job.requires)}
+        farm = {k: v for k, v in farm.items() if v}
+        if waiting:
+            farm["waiting"] = Waiting(reason=waiting)
         return cls(
+            **farm,
             id=job.id,
             status=job.status,
             progress=job.progress,
@@ -124,6 +142,7 @@ class WorkerOut(BaseModel):
     jobs_done: int = Field(description="jobs it has rendered to success")
     started_at: str
     last_heartbeat: str
+    tags: list[str] = Field([], description="it runs only jobs requiring none beyond these")
 
     @classmethod
     def from_record(cls, w: WorkerRecord) -> WorkerOut:

@@ -27,6 +27,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from jobs.housekeeping import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
 from jobs.images import MAX_CONVERT_PIXELS
+from jobs.routing import parse_tags
 from kernels.scene import SceneLimits
 
 __all__ = ["Settings", "is_loopback", "token_weakness"]
@@ -102,6 +103,14 @@ class Settings(BaseSettings):
         None,
         description="at most one lease-extending write per this many seconds; "
         "default: min(0.25, lease_seconds / 4)",
+    )
+
+    # --- farm controls (jobs.routing; docs/service.md "Farm controls")
+    worker_tags: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="tags of the workers `brass worker` / `brass serve` start "
+        "(comma-separated, e.g. fp64,big): they run only jobs requiring none beyond "
+        "these; a worker adds fp64 itself when its device has it",
     )
 
     # --- images
@@ -201,7 +210,12 @@ class Settings(BaseSettings):
         16384, description="request line and headers beyond this size are refused (431)"
     )
 
-    @field_validator("allowed_hosts", mode="before")
+    @field_validator("worker_tags", mode="after")
+    @classmethod
+    def _check_tags(cls, value: list[str]) -> list[str]:
+        return list(parse_tags(value, what="worker_tags"))
+
+    @field_validator("allowed_hosts", "worker_tags", mode="before")
     @classmethod
     def _split_hosts(cls, value):
         """``a.example,b.example`` from a person, or a JSON list (worker_environment)."""
@@ -264,6 +278,7 @@ class Settings(BaseSettings):
             "shutdown_grace": self.shutdown_grace_seconds,
             "storage_backoff_seconds": self.storage_backoff_seconds,
             "max_storage_backoff_seconds": self.max_storage_backoff_seconds,
+            "tags": tuple(self.worker_tags),
         }
 
     def worker_environment(self) -> dict[str, str]:

@@ -1,5 +1,5 @@
 """The client commands, on :class:`brass.Client`: ``submit``, ``get``, ``cancel``,
-``retry``, ``jobs`` and ``workers``.
+``retry``, ``priority``, ``jobs`` and ``workers``.
 
 Errors become exit statuses: a refused scene or request 2 (the server's field errors
 printed), anything else 1 (unreachable server, unknown job, failed job, a server
@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from service.cli import farm_cli
 from service.cli.common import (
     EXIT_FAILED,
     EXIT_OK,
@@ -69,7 +70,9 @@ class _Watcher:
         waited = time.monotonic() - self.t0
         if not self.hinted and job.status == "queued" and waited >= HINT_AFTER_SECONDS:
             self.hinted = True
-            if not self._active_workers():
+            if job.waiting:  # the server says why no live worker can run it
+                self.bar.note(f"brass: job {job.id} waits: {job.waiting}")
+            elif not self._active_workers():
                 self.bar.note(
                     "brass: no live worker on this server: the job waits until one starts "
                     "(brass worker, or brass serve --workers N)"
@@ -93,10 +96,11 @@ def _wait_and_save(client, job, args: argparse.Namespace) -> int:
         with Progress(job.id, enabled=not args.quiet) as bar:
             job.wait(timeout=args.timeout, progress=_Watcher(client, bar))
     except WaitTimeout as exc:
+        waits = f": {exc.job.waiting}" if exc.job.status == "queued" and exc.job.waiting else ""
         return fail(
             EXIT_FAILED,
-            f"job {job.id} is still {exc.job.status} after {args.timeout:g} s (--timeout); "
-            f"it goes on on the server (brass get {job.id})",
+            f"job {job.id} is still {exc.job.status} after {args.timeout:g} s (--timeout)"
+            f"{waits}; it goes on on the server (brass get {job.id})",
         )
     except KeyboardInterrupt:
         return fail(130, f"stopped waiting; job {job.id} goes on (brass get {job.id})")
@@ -131,7 +135,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
         try:
             job = client.submit(scene, priority=args.priority,
                                 idempotency_key=args.idempotency_key, overrides=overrides,
-                                base_dir=Path(args.scene).parent)  # fmt: skip
+                                base_dir=Path(args.scene).parent,
+                                **farm_cli.submit_options(args))  # fmt: skip
         except OSError as exc:  # a mesh file the scene names
             return fail(EXIT_USAGE, f"{args.scene}: {exc}")
         except ValueError as exc:  # an override that does not fit the document
@@ -179,12 +184,22 @@ def cmd_retry(args: argparse.Namespace) -> int:
     """Queue a failed or cancelled job again (servers with POST /v1/jobs/{id}/retry)."""
 
     def action(client, args):
-        job = client.job(args.job).retry()
+        job = client.job(args.job).retry(failed_frames=args.failed_frames)
         if args.wait or args.output:
             return _wait_and_save(client, job, args)
         return _print_job(job, args.json)
 
     return _run(action, args)
+
+
+def cmd_priority(args: argparse.Namespace) -> int:
+    """Change a queued or running job's priority (higher runs first)."""
+    return _run(
+        lambda client, args: _print_job(
+            client.job(args.job).set_priority(args.priority), args.json
+        ),
+        args,
+    )
 
 
 def _print_job(job, as_json: bool) -> int:
@@ -197,6 +212,8 @@ def _print_job(job, as_json: bool) -> int:
           f"finished {job.info.finished_at or '-'}")  # fmt: skip
     if job.error:
         print(f"  error: {job.error}")
+    if job.waiting:
+        print(f"  waiting: {job.waiting}")
     if stats:
         print(f"  render {(stats.get('render_seconds') or 0):.3f} s, "
               f"{stats.get('mrays_per_s') or 0:.1f} Mrays/s on {stats.get('device', '?')}")  # fmt: skip
@@ -207,7 +224,8 @@ def cmd_jobs(args: argparse.Namespace) -> int:
     """List a Brass server's jobs, newest first."""
 
     def action(client, args):
-        page = client.jobs(status=args.status, limit=args.limit, cursor=args.cursor)
+        page = client.jobs(status=args.status, limit=args.limit, cursor=args.cursor,
+                           **farm_cli.list_options(args))  # fmt: skip
         if args.json:
             body = {"jobs": [j.info.model_dump(exclude_unset=True) for j in page.jobs],
                     "next": page.next}  # fmt: skip
@@ -279,6 +297,7 @@ def register(subparsers) -> None:
     _add_wait_options(p, "the job")
     p.add_argument("--priority", type=int, default=0, help="higher runs first (default 0)")
     p.add_argument("--idempotency-key", help="resubmitting with the same key returns the same job")
+    farm_cli.add_submit_options(p)
     add_override_options(p)
     p.set_defaults(func=cmd_submit)
 
@@ -293,13 +312,25 @@ def register(subparsers) -> None:
         p.add_argument("--json", action="store_true", help="the job as JSON")
         if func is not cmd_cancel:
             _add_wait_options(p, "the job to finish")
+        if func is cmd_retry:
+            p.add_argument("--failed-frames", action="store_true", help="only its failed frames")
         p.set_defaults(func=func)
+
+    p = subparsers.add_parser(
+        "priority", help="change a job's priority", description=cmd_priority.__doc__
+    )
+    p.add_argument("job", help="the job id")
+    p.add_argument("priority", type=int, help="the new priority (higher runs first)")
+    _add_client_options(p)
+    p.add_argument("--json", action="store_true", help="the job as JSON")
+    p.set_defaults(func=cmd_priority)
 
     p = subparsers.add_parser("jobs", help="list a server's jobs", description=cmd_jobs.__doc__)
     _add_client_options(p)
     p.add_argument("--status", choices=["queued", "running", "succeeded", "failed", "cancelled"])
     p.add_argument("--limit", type=int, default=50, help="at most this many (≤ 500)")
     p.add_argument("--cursor", help="the next page (printed after a full page)")
+    farm_cli.add_list_options(p)
     p.add_argument("--json", action="store_true", help="the raw JSON page")
     p.set_defaults(func=cmd_jobs)
 

@@ -37,7 +37,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """Run the HTTP API and local render workers until SIGTERM or Ctrl-C."""
     import uvicorn
 
-    flags = ("host", "port", "data_dir", "workers", "token", "token_file")
+    flags = ("host", "port", "data_dir", "workers", "token", "token_file", "worker_tags")
     settings = load_settings(
         database_url=args.database,
         insecure_bind=True if args.insecure_bind else None,
@@ -99,7 +99,10 @@ def _exit_with_parent(parent_pid: int) -> None:
 
 def cmd_worker(args: argparse.Namespace) -> int:
     """Run one render worker: take jobs from the store and render them."""
-    settings = load_settings(data_dir=args.data_dir, database_url=args.database, device=args.device)
+    settings = load_settings(
+        data_dir=args.data_dir, database_url=args.database, device=args.device,
+        worker_tags=args.tags,
+    )  # fmt: skip
     logging.basicConfig(
         level=args.log_level.upper(),
         format=f"%(asctime)s worker[{os.getpid()}] %(name)s %(levelname)s %(message)s",
@@ -142,6 +145,11 @@ def register(subparsers) -> None:
         help="allow a non-loopback --host without a token (BRASS_INSECURE_BIND)",
     )
     p.add_argument("--access-log", action="store_true", help="log every request")
+    p.add_argument(
+        "--worker-tags",
+        metavar="TAGS",
+        help="tags of its workers, e.g. fp64,big (BRASS_WORKER_TAGS)",
+    )
     p.set_defaults(func=cmd_serve)
 
     p = subparsers.add_parser(
@@ -149,5 +157,11 @@ def register(subparsers) -> None:
     )
     _add_store_options(p)
     p.add_argument("--device", default=None, help="OpenCL device name substring (BRASS_DEVICE)")
+    p.add_argument(
+        "--tags",
+        metavar="TAGS",
+        help="run only jobs requiring none but these tags, e.g. fp64,big (BRASS_WORKER_TAGS; "
+        "fp64 is added when the device has it)",
+    )
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_worker)

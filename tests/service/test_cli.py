@@ -152,11 +152,14 @@ def test_get_cancel_retry_jobs_workers(server, heavy_doc, tmp_path):
     assert res.returncode == 1 and f"job {job_id} cancelled" in res.stderr
     assert not (tmp_path / "x.png").exists()
 
-    res = brass("retry", job_id, *url)  # the server has no POST /v1/jobs/{id}/retry yet
-    assert res.returncode == 1 and "does not support retry" in res.stderr, res.stderr
-    assert "Traceback" not in res.stderr
     res = brass("jobs", "--status", "cancelled", *url)
     assert res.returncode == 0 and job_id in res.stdout
+    res = brass("retry", job_id, *url)  # POST /v1/jobs/{id}/retry: queued again
+    assert res.returncode == 0 and f"{job_id}  queued" in res.stdout, res.stderr
+    res = brass("retry", job_id, *url)  # queued, or running once the first one is done
+    assert res.returncode == 1 and "409" in res.stderr and "can be retried" in res.stderr
+    assert "Traceback" not in res.stderr
+    brass("cancel", job_id, *url)
     res = brass("get", "no-such-job", *url)
     assert res.returncode == 1 and "404" in res.stderr
     brass("cancel", first, *url)  # frees the worker for the next test (or it had finished)

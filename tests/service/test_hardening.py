@@ -234,8 +234,8 @@ def test_idempotent_replay_under_a_full_queue_is_200(make_api):
 
 def test_405_allow_lists_every_method_of_the_path(api):
     r = api.options("/v1/jobs/x")
-    assert_problem(r, 405, "DELETE, GET, HEAD")
-    assert r.headers["allow"] == "DELETE, GET, HEAD"
+    assert_problem(r, 405, "DELETE, GET, HEAD, PATCH")
+    assert r.headers["allow"] == "DELETE, GET, HEAD, PATCH"
     assert api.put("/v1/jobs").headers["allow"] == "GET, HEAD, POST"
     assert api.post("/metrics").headers["allow"] == "GET, HEAD"
     assert api.delete("/v1/jobs/x/image").headers["allow"] == "GET, HEAD"
@@ -267,10 +267,10 @@ def test_image_format_aliases_and_refusal(api):
 @pytest.mark.parametrize(
     "url, name, takes",
     [
-        ("/v1/jobs?stauts=failed", "stauts", "cursor, limit, status"),
+        ("/v1/jobs?stauts=failed", "stauts", "cursor, label, limit, status"),
         ("/v1/workers?foo=1&limit=3", "foo", "limit, state"),
         ("/v1/jobs/x/image?format=png&size=2", "size", "format"),
-        ("/v1/jobs?=1", "", "cursor, limit, status"),
+        ("/v1/jobs?=1", "", "cursor, label, limit, status"),
         ("/healthz?verbose", "verbose", "no query parameters"),
         ("/metrics?x=1", "x", "no query parameters"),
     ],
@@ -304,6 +304,8 @@ def test_every_declared_query_parameter_is_accepted(api):
     doc = api.get("/openapi.json").json()
     values = {"status": "queued", "limit": "5", "cursor": "x", "format": "png"}
     values |= {"state": "active", "priority": "1"}
+    values |= {"name": "n", "labels": "a=1", "requires": "fp64", "label": "a=1", "frames": "failed"}
+    values |= {"created_after": "2026-01-01T00:00:00Z", "created_before": "2026-01-01T00:00:00Z"}
     for path, method, op in _operations(doc):
         query = {p["name"]: values[p["name"]] for p in op.get("parameters", []) if p["in"] == "query"}  # fmt: skip
         r = api.request(method, path.replace("{job_id}", job), params=query, headers=JSON)
@@ -322,7 +324,7 @@ def test_openapi_asks_for_a_token_only_when_the_server_has_one(make_api):
             assert "securitySchemes" not in doc.get("components", {})
         else:
             v1 = {f"{m} {p}" for p, m, op in ops if p.startswith("/v1/")}
-            assert secured == v1 == with_401 and len(v1) == 9
+            assert secured == v1 == with_401 and len(v1) == 11
             assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
         assert all("422" in op["responses"] for _, _, op in ops)  # unknown parameters
 

@@ -81,6 +81,10 @@ def rendered(api, stats_extra: dict | None = None) -> str:
     return job_id
 
 
+def _patch(api, job_id: str, body: bytes, media: str = "application/json"):
+    return api.patch(f"/v1/jobs/{job_id}", content=body, headers={"Content-Type": media})
+
+
 def test_job_operations_validate(api, checker):
     r = submit(api)
     checker.check(r, 202)
@@ -98,9 +102,19 @@ def test_job_operations_validate(api, checker):
     checker.check(api.get(f"/v1/jobs/{job['id']}/image"), 409)
     checker.check(api.get(f"/v1/jobs/{job['id']}/image", params={"format": "gif"}), 422)
     checker.check(api.get(f"/v1/jobs/{'0' * 32}/image"), 404)
+    checker.check(_patch(api, job["id"], b'{"priority": 3}'), 200)
+    checker.check(_patch(api, job["id"], b'{"priority": "x"}'), 422)
+    checker.check(_patch(api, job["id"], b'{"priority": 3}', "text/plain"), 415)
+    checker.check(_patch(api, job["id"], b" " * 2048), 413)
+    checker.check(_patch(api, "0" * 32, b'{"priority": 3}'), 404)
+    checker.check(api.post(f"/v1/jobs/{job['id']}/retry"), 409)
+    checker.check(api.post(f"/v1/jobs/{job['id']}/retry", params={"frames": "x"}), 422)
+    checker.check(api.post(f"/v1/jobs/{'0' * 32}/retry"), 404)
     checker.check(api.delete(f"/v1/jobs/{job['id']}"), 200)
     checker.check(api.delete(f"/v1/jobs/{job['id']}"), 409)
     checker.check(api.delete(f"/v1/jobs/{'0' * 32}"), 404)
+    checker.check(_patch(api, job["id"], b'{"priority": 3}'), 409)
+    checker.check(api.post(f"/v1/jobs/{job['id']}/retry"), 200)
 
     done = rendered(api, stats_extra={"error_estimate": 0.001})
     r = api.get(f"/v1/jobs/{done}")
@@ -150,6 +164,8 @@ def test_limits_and_auth_problems_validate(make_api):
     checker.check(submit(api), 401)
     checker.check(api.get(f"/v1/jobs/{'0' * 32}"), 401)
     checker.check(api.get("/v1/workers"), 401)
+    checker.check(_patch(api, "0" * 32, b'{"priority": 3}'), 401)
+    checker.check(api.post(f"/v1/jobs/{'0' * 32}/retry"), 401)
     checker.check(api.post("/v1/assets", content=MESH, headers={"Content-Type": "model/ply"}), 401)
     checker.check(submit(api, headers=auth), 413)
     api = make_api(max_asset_bytes=64)
@@ -174,6 +190,8 @@ def test_every_operation_is_exercised(make_api):
         ("get", "/v1/jobs"),
         ("get", "/v1/jobs/{job_id}"),
         ("delete", "/v1/jobs/{job_id}"),
+        ("patch", "/v1/jobs/{job_id}"),
+        ("post", "/v1/jobs/{job_id}/retry"),
         ("get", "/v1/jobs/{job_id}/image"),
         ("get", "/v1/workers"),
         ("post", "/v1/assets"),
@@ -203,6 +221,7 @@ def test_from_job_is_the_api_md_job(api):
     assert out["status"] == "queued" and out["started_at"] is None and out["stats"] is None
     assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z", out["created_at"])
     assert out["links"] == {"self": f"/v1/jobs/{job_id}", "image": f"/v1/jobs/{job_id}/image"}
+    store.register_worker("h:1:x", lease_seconds=30, host="h", pid=1)  # else it is "waiting"
     assert api.get(f"/v1/jobs/{job_id}").json() == out
 
 

@@ -23,6 +23,7 @@ from jobs.models import (
 )
 from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
+from service.api import farm_params as farm
 from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
 from service.problems import Problem, body_too_large, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
@@ -65,9 +66,11 @@ def _is_json(content_type: str | None) -> bool:
     )
 
 
-async def read_body(request: Request, limit: int) -> bytes:
+async def read_body(
+    request: Request, limit: int, *, what: str = "the scene document", setting="max_body_bytes"
+) -> bytes:
     """The request body, refused with 413 as soon as it is known to exceed ``limit`` bytes."""
-    too_large = body_too_large("the scene document", limit, "max_body_bytes")
+    too_large = body_too_large(what, limit, setting)
     declared = request.headers.get("content-length")
     if declared is not None:
         try:
@@ -87,18 +90,19 @@ async def read_body(request: Request, limit: int) -> bytes:
 
 def _job_out(request: Request, job: Job) -> JobOut:
     """The job as the API shows it: its error without the server's paths (the server
-    log has them)."""
-    out = JobOut.from_job(job, request.app)
+    log has them); for a queued job no live worker can run, why."""
+    out = JobOut.from_job(job, request.app, waiting=farm.waiting(request, job))
     if out.error:
         out = out.model_copy(update={"error": scrub_paths(out.error)})
     return out
 
 
-def request_fingerprint(body: bytes, *, priority: int) -> str:
+def request_fingerprint(body: bytes, *, priority: int, farm: dict | None = None) -> str:
     """What an Idempotency-Key is compared on: the body and the query parameters, by
-    value (``?priority=05`` is ``?priority=5``). With every parameter at its default it
-    is the body's SHA-256 alone, as for jobs stored before parameters counted."""
-    params = {"priority": priority} if priority != 0 else {}
+    value (``?priority=05`` is ``?priority=5``; ``farm``: the farm controls' parsed
+    values). With every parameter at its default it is the body's SHA-256 alone, as
+    for jobs stored before parameters counted."""
+    params = {k: v for k, v in {"priority": priority, **(farm or {})}.items() if v}
     digest = hashlib.sha256()
     if params:
         digest.update(json.dumps(params, sort_keys=True).encode() + b"\n")
@@ -141,7 +145,9 @@ def _get(store, job_id: str) -> Job:
         raise _not_found(job_id) from None
 
 
-def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None):
+def _queue(
+    store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None, farm: dict
+):
     """Queue the job: ``(job, created)``; a full queue is 429, a reused key 422."""
     try:
         return store.submit(
@@ -152,6 +158,7 @@ def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: 
             body_sha256=fingerprint,
             max_attempts=settings.max_attempts,
             max_queue=settings.max_queue,
+            **farm,
         )
     except QueueFull as exc:
         # The store checks the Idempotency-Key first: a replay is answered even when full.
@@ -166,7 +173,7 @@ def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: 
         raise Problem(
             422,
             "this Idempotency-Key was already used with a different request body or "
-            "query parameters (priority)",
+            "query parameters (priority, name, labels, requires)",
             type="idempotency-key-reused",
             title="Idempotency-Key reused",
         ) from None
@@ -201,6 +208,9 @@ async def submit_job(
             min_length=1, max_length=255, description="the same key and body return the same job"
         ),
     ] = None,
+    name: farm.NameQuery = None,
+    labels: farm.LabelsQuery = None,
+    requires: farm.RequiresQuery = None,
 ):
     """Submit a scene: it is validated, then queued (202, Location: the job)."""
     if not _is_json(request.headers.get("content-type")):
@@ -209,16 +219,18 @@ async def submit_job(
             "send the scene as JSON with 'Content-Type: application/json'",
             type="unsupported-media-type",
         )
+    job_farm = farm.submit_values(name, labels, requires)
     body = await read_body(request, settings.max_body_bytes)
     # Parsing a large mesh is CPU work: keep it off the event loop.
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
     # A mesh by asset must name a stored one; its size counts against the limits.
     await run_in_threadpool(check_scene_assets, scene, assets, settings.scene_limits)
     job, created = await run_in_threadpool(
-        _queue, store, settings, scene, request_fingerprint(body, priority=priority),
-        priority, idempotency_key,
+        _queue, store, settings, scene,
+        request_fingerprint(body, priority=priority, farm=farm.fingerprint(job_farm)),
+        priority, idempotency_key, job_farm,
     )  # fmt: skip
-    out = _job_out(request, job)
+    out = await run_in_threadpool(_job_out, request, job)
     response.status_code = 202 if created else 200
     response.headers["Location"] = out.links.self
     return out
@@ -236,12 +248,17 @@ def list_jobs(
     status: Annotated[JobStatus | None, Query(description="only jobs in this state")] = None,
     limit: Annotated[int, Query(ge=1, le=500, description="jobs per page")] = 50,
     cursor: Annotated[str | None, Query(description="the `next` of the previous page")] = None,
+    label: farm.LabelFilter = None,
+    created_after: farm.TimeFilter = None,
+    created_before: farm.TimeFilter = None,
 ):
-    """List jobs, newest first, a page at a time."""
+    """List jobs, newest first, a page at a time; filtered by state, labels and
+    creation time."""
     try:
         jobs, next_cursor = store.list(
-            status=status, limit=limit, cursor=cursor, include_scene=False
-        )
+            status=status, limit=limit, cursor=cursor, include_scene=False,
+            **farm.list_filters(label, created_after, created_before),
+        )  # fmt: skip
     except InvalidCursor as exc:
         raise Problem(
             422,

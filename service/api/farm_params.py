@@ -1,0 +1,124 @@
+"""The farm controls' query parameters of ``/v1/jobs`` (submit: ``name``, ``labels``,
+``requires``; list: ``label``, ``created_after``, ``created_before``) and a job's
+``waiting``. The rules are :mod:`jobs.routing`'s; a refusal is a 422 naming the
+parameter."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta
+from typing import Annotated
+
+from fastapi import Query, Request
+
+from jobs import routing
+from jobs.models import Job, JobStatus
+from kernels.scene import FieldError
+from service.problems import Problem
+
+__all__ = [
+    "LabelFilter",
+    "LabelsQuery",
+    "NameQuery",
+    "RequiresQuery",
+    "TimeFilter",
+    "fingerprint",
+    "invalid_query",
+    "list_filters",
+    "submit_values",
+    "waiting",
+]
+
+NameQuery = Annotated[
+    str | None,
+    Query(max_length=routing.MAX_NAME, description="a name for the job (≤ 200 characters)"),
+]
+LabelsQuery = Annotated[
+    list[str] | None,
+    Query(
+        description="key=value labels, comma-separated or repeated (≤ 16; keys of "
+        "a-z 0-9 _ . -, values of ≤ 64 of A-Z a-z 0-9 _ . : / @ + -)",
+        examples=["shot=sq010,dept=lighting"],
+    ),
+]
+RequiresQuery = Annotated[
+    list[str] | None,
+    Query(
+        description="tags a worker must carry to run the job, comma-separated or "
+        "repeated (≤ 16, each 1 to 32 of a-z 0-9 _ . -)",
+        examples=["fp64"],
+    ),
+]
+LabelFilter = Annotated[
+    list[str] | None,
+    Query(description="only jobs with this key=value label; repeated: all of them"),
+]
+TimeFilter = Annotated[
+    datetime | None,
+    Query(description="ISO 8601 time (UTC when it has no offset), exclusive"),
+]
+
+
+def invalid_query(name: str, message: str) -> Problem:
+    return Problem(
+        422,
+        message,
+        type="invalid-request",
+        title="Invalid request parameters",
+        errors=[FieldError(f"query.{name}", message)],
+    )
+
+
+def _checked(name: str, parse, value):
+    try:
+        return parse(value, what=name)
+    except ValueError as exc:
+        raise invalid_query(name, str(exc)) from None
+
+
+def submit_values(name: str | None, labels: list[str] | None, requires: list[str] | None) -> dict:
+    """``JobStore.submit``'s ``name``, ``labels`` and ``requires`` from the query."""
+    return {
+        "name": _checked("name", routing.check_name, name),
+        "labels": _checked("labels", routing.parse_labels, labels),
+        "requires": _checked("requires", routing.parse_tags, requires),
+    }
+
+
+def fingerprint(values: dict) -> dict:
+    """The submit values an Idempotency-Key compares (JSON-ready, empty ones left out)."""
+    out = {**values, "requires": list(values["requires"])}
+    return {k: v for k, v in out.items() if v}
+
+
+def _utc(value: datetime | None, *, after: bool = False) -> datetime | None:
+    """``value`` in UTC (naive: taken as UTC) at the job JSON's millisecond precision:
+    "after T" is after every time the API shows as T (the store keeps microseconds),
+    so a job's own ``created_at`` leaves it out."""
+    if value is None:
+        return None
+    value = value if value.tzinfo else value.replace(tzinfo=UTC)
+    value = value.replace(microsecond=value.microsecond // 1000 * 1000)
+    return value + timedelta(microseconds=999) if after else value
+
+
+def list_filters(
+    label: list[str] | None, created_after: datetime | None, created_before: datetime | None
+) -> dict:
+    """``JobStore.list``'s ``labels``, ``created_after`` and ``created_before``."""
+    return {
+        "labels": _checked("label", routing.parse_labels, label),
+        "created_after": _utc(created_after, after=True),
+        "created_before": _utc(created_before),
+    }
+
+
+def waiting(request: Request, job: Job) -> str | None:
+    """Why no live worker can run ``job`` (queued only), else None. The live workers'
+    tags are read once per request (a list of jobs asks once)."""
+    if job.status is not JobStatus.QUEUED:
+        return None
+    state = request.state
+    live = getattr(state, "live_tags", None)
+    if live is None:
+        live = state.live_tags = request.app.state.store.live_tags()
+    return routing.waiting_reason(job.requires, live)
