@@ -407,8 +407,10 @@ def _farm_params(priority: int, name, labels, requires) -> dict[str, Any] | None
         params["name"] = name
     if labels:
         params["labels"] = [f"{k}={v}" for k, v in labels.items()]
-    if requires := [requires] if isinstance(requires, str) else list(requires):
-        params["requires"] = requires
+    if isinstance(requires, str):  # "fp64,big": the API takes one tag a parameter
+        requires = requires.split(",")
+    if tags := [t.strip() for t in requires if t.strip()]:
+        params["requires"] = tags
     return params or None
 
 

@@ -50,6 +50,10 @@ TAG = re.compile(r"[a-z0-9][a-z0-9_.-]{0,31}")
 """A tag (and a label key): lowercase letters, digits, ``_ . -``; 1 to 32 characters."""
 LABEL_VALUE = re.compile(r"[A-Za-z0-9_.:/@+-]{0,64}")
 """A label value: up to 64 of letters, digits and ``_ . : / @ + -`` (no comma, no space)."""
+# The same rules as OpenAPI patterns (the API's query parameters declare them).
+TAG_PATTERN = "^" + TAG.pattern + "$"
+LABEL_PATTERN = "^" + TAG.pattern + "=" + LABEL_VALUE.pattern + "$"
+NAME_PATTERN = "^[^\\x00-\\x1f\\x7f]*$"
 MAX_TAGS = 16
 MAX_LABELS = 16
 MAX_NAME = 200
@@ -57,14 +61,17 @@ FP64 = "fp64"
 """The tag a worker adds by itself when its device computes in double precision."""
 
 
-def parse_tags(values: str | Iterable[str] | None, *, what: str = "tags") -> tuple[str, ...]:
-    """Comma-separated tags (a string, or several) as a sorted tuple without repeats;
-    ``ValueError`` naming the bad tag and the rule."""
+def parse_tags(
+    values: str | Iterable[str] | None, *, what: str = "tags", split: bool = True
+) -> tuple[str, ...]:
+    """Tags (a string, or several; each comma-separated, spaces around ignored, unless
+    ``split`` is False: then each value is one tag exactly) as a sorted tuple without
+    repeats; ``ValueError`` naming the bad tag and the rule."""
     if values is None:
         return ()
     if isinstance(values, str):
         values = [values]
-    tags = {t.strip() for v in values for t in v.split(",") if t.strip()}
+    tags = set(_items(values, split))
     for t in sorted(tags):
         if not TAG.fullmatch(t):
             raise ValueError(
@@ -74,6 +81,12 @@ def parse_tags(values: str | Iterable[str] | None, *, what: str = "tags") -> tup
     if len(tags) > MAX_TAGS:
         raise ValueError(f"{what}: {len(tags)} tags, at most {MAX_TAGS}")
     return tuple(sorted(tags))
+
+
+def _items(values: Iterable[str], split: bool) -> list[str]:
+    if not split:
+        return list(values)
+    return [item.strip() for v in values for item in v.split(",") if item.strip()]
 
 
 def encode_tags(tags: Iterable[str]) -> str:
@@ -106,17 +119,18 @@ def device_tags(device) -> tuple[str, ...]:
     return (FP64,) if "cl_khr_fp64" in extensions.split() else ()
 
 
-def parse_labels(pairs: str | Iterable[str] | None, *, what: str = "labels") -> dict[str, str]:
-    """``k=v`` pairs (comma-separated, in one string or several) as a dict; a key given
-    twice keeps its last value. ``ValueError`` naming the bad pair and the rule."""
+def parse_labels(
+    pairs: str | Iterable[str] | None, *, what: str = "labels", split: bool = True
+) -> dict[str, str]:
+    """``k=v`` pairs (in one string or several; each comma-separated unless ``split`` is
+    False: then each value is one pair exactly) as a dict; a key given twice keeps its
+    last value. ``ValueError`` naming the bad pair and the rule."""
     if pairs is None:
         return {}
     if isinstance(pairs, str):
         pairs = [pairs]
     out: dict[str, str] = {}
-    for pair in (p.strip() for v in pairs for p in v.split(",")):
-        if not pair:
-            continue
+    for pair in _items(pairs, split):
         key, eq, value = pair.partition("=")
         if not eq or not TAG.fullmatch(key):
             raise ValueError(

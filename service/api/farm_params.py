@@ -28,29 +28,44 @@ __all__ = [
     "waiting",
 ]
 
+
+def _each(pattern: str, most: int) -> dict:
+    """The OpenAPI constraints of a repeatable parameter: each value matches
+    ``pattern``, at most ``most`` of them (for the document: the check is ours, so that
+    a refusal names the rule)."""
+    return {"items": {"type": "string", "pattern": pattern}, "maxItems": most}
+
+
 NameQuery = Annotated[
     str | None,
-    Query(max_length=routing.MAX_NAME, description="a name for the job (≤ 200 characters)"),
+    Query(
+        max_length=routing.MAX_NAME,
+        description="a name for the job (≤ 200 characters, no control characters)",
+        json_schema_extra={"pattern": routing.NAME_PATTERN},
+    ),
 ]
 LabelsQuery = Annotated[
     list[str] | None,
     Query(
-        description="key=value labels, comma-separated or repeated (≤ 16; keys of "
+        description="a key=value label; repeat the parameter for more (≤ 16; keys of "
         "a-z 0-9 _ . -, values of ≤ 64 of A-Z a-z 0-9 _ . : / @ + -)",
-        examples=["shot=sq010,dept=lighting"],
+        json_schema_extra=_each(routing.LABEL_PATTERN, routing.MAX_LABELS),
     ),
 ]
 RequiresQuery = Annotated[
     list[str] | None,
     Query(
-        description="tags a worker must carry to run the job, comma-separated or "
-        "repeated (≤ 16, each 1 to 32 of a-z 0-9 _ . -)",
-        examples=["fp64"],
+        description="a tag a worker must carry to run the job; repeat the parameter for "
+        "more (≤ 16, each 1 to 32 of a-z 0-9 _ . -)",
+        json_schema_extra=_each(routing.TAG_PATTERN, routing.MAX_TAGS),
     ),
 ]
 LabelFilter = Annotated[
     list[str] | None,
-    Query(description="only jobs with this key=value label; repeated: all of them"),
+    Query(
+        description="only jobs with this key=value label; repeated: all of them",
+        json_schema_extra=_each(routing.LABEL_PATTERN, routing.MAX_LABELS),
+    ),
 ]
 TimeFilter = Annotated[
     datetime | None,
@@ -68,9 +83,9 @@ def invalid_query(name: str, message: str) -> Problem:
     )
 
 
-def _checked(name: str, parse, value):
+def _checked(name: str, parse, value, **kw):
     try:
-        return parse(value, what=name)
+        return parse(value, what=name, **kw)
     except ValueError as exc:
         raise invalid_query(name, str(exc)) from None
 
@@ -79,8 +94,8 @@ def submit_values(name: str | None, labels: list[str] | None, requires: list[str
     """``JobStore.submit``'s ``name``, ``labels`` and ``requires`` from the query."""
     return {
         "name": _checked("name", routing.check_name, name),
-        "labels": _checked("labels", routing.parse_labels, labels),
-        "requires": _checked("requires", routing.parse_tags, requires),
+        "labels": _checked("labels", routing.parse_labels, labels, split=False),
+        "requires": _checked("requires", routing.parse_tags, requires, split=False),
     }
 
 
@@ -106,7 +121,7 @@ def list_filters(
 ) -> dict:
     """``JobStore.list``'s ``labels``, ``created_after`` and ``created_before``."""
     return {
-        "labels": _checked("label", routing.parse_labels, label),
+        "labels": _checked("label", routing.parse_labels, label, split=False),
         "created_after": _utc(created_after, after=True),
         "created_before": _utc(created_before),
     }

@@ -127,7 +127,7 @@ def test_retry_of_failed_frames_and_bad_requests(api):
 
 
 def test_name_labels_requires_at_submit_and_the_list_filters(farm_api):
-    r = submit(farm_api, name="hero", labels="shot=sq010,dept=light", requires="fp64")
+    r = submit(farm_api, name="hero", labels=["shot=sq010", "dept=light"], requires="fp64")
     assert r.status_code == 202, r.text
     hero = r.json()
     assert (hero["name"], hero["labels"], hero["requires"]) == (
@@ -159,7 +159,9 @@ def test_bad_names_labels_tags_and_times_are_422_naming_the_parameter(api):
         ({"labels": "shot"}, "query.labels"),
         ({"labels": "Shot=1"}, "query.labels"),
         ({"requires": "FP64"}, "query.requires"),
-        ({"requires": ",".join(f"t{i}" for i in range(17))}, "query.requires"),
+        ({"requires": [f"t{i}" for i in range(17)]}, "query.requires"),
+        ({"requires": "fp64,big"}, "query.requires"),  # one tag a value: the pattern's rule
+        ({"labels": "a=1,b=2"}, "query.labels"),
         ({"name": "n" * 201}, "query.name"),
         ({"name": "a\tb"}, "query.name"),
     ):
@@ -171,9 +173,9 @@ def test_bad_names_labels_tags_and_times_are_422_naming_the_parameter(api):
 
 def test_an_idempotency_key_compares_the_farm_parameters(api):
     key = {"Idempotency-Key": "k-farm"}
-    first = submit(api, headers=key, requires="fp64", labels="a=1")
+    first = submit(api, headers=key, requires=["fp64", "big"], labels="a=1")
     assert first.status_code == 202
-    again = submit(api, headers=key, requires="fp64", labels="a=1")
+    again = submit(api, headers=key, requires=["big", "fp64", "big"], labels="a=1")
     assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
     assert_problem(submit(api, headers=key, requires="big"), 422, "idempotency-key-reused")
 
