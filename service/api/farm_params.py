@@ -44,29 +44,32 @@ NameQuery = Annotated[
         json_schema_extra={"pattern": routing.NAME_PATTERN},
     ),
 ]
-LabelsQuery = Annotated[
-    list[str] | None,
-    Query(
-        description="a key=value label; repeat the parameter for more (≤ 16; keys of "
-        "a-z 0-9 _ . -, values of ≤ 64 of A-Z a-z 0-9 _ . : / @ + -)",
-        json_schema_extra=_each(routing.LABEL_PATTERN, routing.MAX_LABELS),
-    ),
-]
-RequiresQuery = Annotated[
-    list[str] | None,
-    Query(
-        description="a tag a worker must carry to run the job; repeat the parameter for "
-        "more (≤ 16, each 1 to 32 of a-z 0-9 _ . -)",
-        json_schema_extra=_each(routing.TAG_PATTERN, routing.MAX_TAGS),
-    ),
-]
-LabelFilter = Annotated[
-    list[str] | None,
-    Query(
-        description="only jobs with this key=value label; repeated: all of them",
-        json_schema_extra=_each(routing.LABEL_PATTERN, routing.MAX_LABELS),
-    ),
-]
+
+
+def _repeated(description: str, pattern: str, most: int):
+    """A repeatable query parameter whose values match ``pattern``, at most ``most``."""
+    return Annotated[
+        list[str] | None, Query(description=description, json_schema_extra=_each(pattern, most))
+    ]
+
+
+LabelsQuery = _repeated(
+    "a key=value label; repeat the parameter for more (≤ 16; keys of a-z 0-9 _ . -, "
+    "values of ≤ 64 of A-Z a-z 0-9 _ . : / @ + -)",
+    routing.LABEL_PATTERN,
+    routing.MAX_LABELS,
+)
+RequiresQuery = _repeated(
+    "a tag a worker must carry to run the job; repeat the parameter for more (≤ 16, "
+    "each 1 to 32 of a-z 0-9 _ . -)",
+    routing.TAG_PATTERN,
+    routing.MAX_TAGS,
+)
+LabelFilter = _repeated(
+    "only jobs with this key=value label; repeated: all of them",
+    routing.LABEL_PATTERN,
+    routing.MAX_LABELS,
+)
 TimeFilter = Annotated[
     datetime | None,
     Query(description="ISO 8601 time (UTC when it has no offset), exclusive"),

@@ -41,15 +41,23 @@ def since(value: str) -> datetime:
     return when if when.tzinfo else when.replace(tzinfo=UTC)
 
 
-def add_submit_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--name", type=_checked(routing.check_name, "--name"), help="a name for the job")
+def _add_label_option(p: argparse.ArgumentParser, help: str) -> None:
     p.add_argument(
         "--label",
         action="append",
         type=_checked(routing.parse_labels, "--label"),
         metavar="KEY=VALUE",
-        help="a label (repeat for several)",
+        help=help,
     )
+
+
+def _labels(args: argparse.Namespace) -> dict[str, str]:
+    return {k: v for d in args.label or () for k, v in d.items()}
+
+
+def add_submit_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--name", type=_checked(routing.check_name, "--name"), help="a name for the job")
+    _add_label_option(p, "a label (repeat for several)")
     p.add_argument(
         "--requires",
         action="append",
@@ -61,19 +69,12 @@ def add_submit_options(p: argparse.ArgumentParser) -> None:
 
 def submit_options(args: argparse.Namespace) -> dict:
     """``Client.submit``'s ``name``, ``labels`` and ``requires`` from the options."""
-    labels = {k: v for d in args.label or () for k, v in d.items()}
     requires = sorted({t for tags in args.requires or () for t in tags})
-    return {"name": args.name, "labels": labels, "requires": requires}
+    return {"name": args.name, "labels": _labels(args), "requires": requires}
 
 
 def add_list_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--label",
-        action="append",
-        type=_checked(routing.parse_labels, "--label"),
-        metavar="KEY=VALUE",
-        help="only jobs with this label (repeat: all of them)",
-    )
+    _add_label_option(p, "only jobs with this label (repeat: all of them)")
     p.add_argument(
         "--since", type=since, metavar="WHEN", help="only jobs created since (10m, 2h, 1d, or ISO)"
     )
@@ -81,5 +82,4 @@ def add_list_options(p: argparse.ArgumentParser) -> None:
 
 def list_options(args: argparse.Namespace) -> dict:
     """``Client.jobs``' ``label`` and ``created_after`` from the options."""
-    labels = {k: v for d in args.label or () for k, v in d.items()}
-    return {"label": labels or None, "created_after": args.since}
+    return {"label": _labels(args) or None, "created_after": args.since}

@@ -244,3 +244,20 @@ def test_tagged_worker_priority_and_retry_through_the_cli(tmp_path):
         assert "gpu" in job["waiting"]["reason"]
     finally:
         assert server.stop() == 0
+
+
+def test_the_cli_checks_farm_options_before_sending(tmp_path):
+    from datetime import UTC, datetime, timedelta
+
+    from service.cli.farm_cli import since
+
+    assert abs(since("10m") - (datetime.now(UTC) - timedelta(minutes=10))) < timedelta(seconds=5)
+    assert since("2026-12-15T10:00:00") == datetime(2026, 12, 15, 10, tzinfo=UTC)
+    for args, words in (
+        (("worker", "--tags", "BAD", "--data-dir", str(tmp_path)), "worker_tags"),
+        (("submit", "x.json", "--requires", "a b"), "--requires"),
+        (("submit", "x.json", "--name", "a\nb"), "control characters"),
+        (("jobs", "--since", "yesterday"), "neither a duration"),
+    ):
+        res = brass(*args)
+        assert res.returncode == 2 and words in res.stderr, (args, res.stderr)
