@@ -27,7 +27,7 @@ import re
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -318,7 +318,7 @@ class Client:
         created_before: datetime | None = None,
     ) -> JobPage:
         """One page of jobs, newest first, optionally only those in ``status``, with
-        every ``key=value`` of ``label``, created after / before these (aware) times."""
+        every ``key=value`` of ``label``, created after / before these times (naive: UTC)."""
         params: dict[str, Any] = {"limit": limit}
         if status:
             params["status"] = status
@@ -327,8 +327,8 @@ class Client:
         if label:
             params["label"] = [f"{k}={v}" for k, v in label.items()]
         for key, when in (("created_after", created_after), ("created_before", created_before)):
-            if when is not None:
-                params[key] = when.isoformat()
+            if when is not None:  # RFC 3339 with its offset; a naive time is taken as UTC
+                params[key] = (when if when.tzinfo else when.replace(tzinfo=UTC)).isoformat()
         page = self._request("GET", "/v1/jobs", params=params).json()
         jobs = [Job(self, JobOut.model_validate(j)) for j in page["jobs"]]
         return JobPage(jobs, page.get("next"))

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Mapping
-from datetime import datetime
+from datetime import UTC, datetime, timedelta, timezone
 
 import sqlalchemy as sa
 
@@ -43,6 +43,7 @@ __all__ = [
     "live_tag_sets",
     "parse_labels",
     "parse_tags",
+    "parse_time",
     "waiting_reason",
 ]
 
@@ -171,6 +172,38 @@ def label_clause(labels: Mapping[str, str]) -> sa.ColumnElement[bool]:
     return sa.and_(
         sa.true(), *(jobs_t.c.labels[k].as_string() == v for k, v in sorted(labels.items()))
     )
+
+
+_RFC3339 = re.compile(
+    r"([0-9]{4})-([0-9]{2})-([0-9]{2})[Tt]([0-9]{2}):([0-9]{2}):([0-9]{2})(\.[0-9]+)?"
+    r"([Zz]|[+-][0-9]{2}:[0-9]{2})"
+)
+
+
+def parse_time(text: str, *, what: str = "time") -> datetime:
+    """An RFC 3339 time (``2026-12-15T10:00:00Z``, an offset or Z required) as an aware
+    UTC datetime. A leap second counts as :59; times beyond Python's years 1 to 9999
+    are clamped to them. ``ValueError`` naming ``what`` for anything else."""
+    m = _RFC3339.fullmatch(text)
+    try:
+        if m is None:
+            raise ValueError
+        year, month, day, hour, minute, second = (int(g) for g in m.groups()[:6])
+        micro = int((m[7] or ".0")[1:7].ljust(6, "0"))
+        zone = UTC
+        if m[8] not in ("Z", "z"):
+            sign = -1 if m[8][0] == "-" else 1
+            hours, minutes = int(m[8][1:3]), int(m[8][4:6])
+            zone = timezone(sign * timedelta(hours=hours, minutes=minutes))
+        local = datetime(max(year, 1), month, day, hour, minute, min(second, 59), micro, zone)
+    except ValueError:
+        raise ValueError(
+            f"{what}: {text[:40]!r} is not an RFC 3339 time such as 2026-12-15T10:00:00Z"
+        ) from None
+    try:
+        return local.astimezone(UTC)
+    except OverflowError:
+        return datetime.min.replace(tzinfo=UTC) if year < 5000 else datetime.max.replace(tzinfo=UTC)
 
 
 def live_tag_sets(conn, now: datetime) -> list[tuple[str, ...]]:

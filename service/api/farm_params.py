@@ -71,8 +71,12 @@ LabelFilter = _repeated(
     routing.MAX_LABELS,
 )
 TimeFilter = Annotated[
-    datetime | None,
-    Query(description="ISO 8601 time (UTC when it has no offset), exclusive"),
+    str | None,
+    Query(
+        description="an RFC 3339 time with its offset, e.g. 2026-12-15T10:00:00Z (exclusive)",
+        max_length=64,
+        json_schema_extra={"format": "date-time"},
+    ),
 ]
 
 
@@ -108,25 +112,27 @@ def fingerprint(values: dict) -> dict:
     return {k: v for k, v in out.items() if v}
 
 
-def _utc(value: datetime | None, *, after: bool = False) -> datetime | None:
-    """``value`` in UTC (naive: taken as UTC) at the job JSON's millisecond precision:
-    "after T" is after every time the API shows as T (the store keeps microseconds),
-    so a job's own ``created_at`` leaves it out."""
-    if value is None:
+def _time(name: str, text: str | None, *, after: bool = False) -> datetime | None:
+    """The time ``text`` at the job JSON's millisecond precision: "after T" is after
+    every time the API shows as T (the store keeps microseconds), so a job's own
+    ``created_at`` leaves it out."""
+    if text is None:
         return None
-    value = value if value.tzinfo else value.replace(tzinfo=UTC)
+    value = _checked(name, routing.parse_time, text)
     value = value.replace(microsecond=value.microsecond // 1000 * 1000)
-    return value + timedelta(microseconds=999) if after else value
+    if after and value < datetime.max.replace(tzinfo=UTC) - timedelta(milliseconds=1):
+        value += timedelta(microseconds=999)
+    return value
 
 
 def list_filters(
-    label: list[str] | None, created_after: datetime | None, created_before: datetime | None
+    label: list[str] | None, created_after: str | None, created_before: str | None
 ) -> dict:
     """``JobStore.list``'s ``labels``, ``created_after`` and ``created_before``."""
     return {
         "labels": _checked("label", routing.parse_labels, label, split=False),
-        "created_after": _utc(created_after, after=True),
-        "created_before": _utc(created_before),
+        "created_after": _time("created_after", created_after, after=True),
+        "created_before": _time("created_before", created_before),
     }
 
 

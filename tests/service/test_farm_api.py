@@ -75,6 +75,8 @@ def test_patch_bodies_are_checked(api):
     assert_problem(patch(api, UNKNOWN, {"priority": 1}), 404, "job-not-found")
     for body, words in (
         ({"priority": "high"}, ["body.priority", "integer"]),
+        ({"priority": "5"}, ["body.priority", "integer"]),
+        ({"priority": 2.5}, ["body.priority", "integer"]),
         ({"priority": True}, ["body.priority"]),
         ({"priority": 1_000_001}, ["body.priority", "1000000"]),
         ({"priority": 1, "status": "queued"}, ["body.status"]),
@@ -87,6 +89,8 @@ def test_patch_bodies_are_checked(api):
     r = patch(api, job_id, {"priority": 1}, headers={"Content-Type": "text/plain"})
     assert_problem(r, 415, "application/json")
     assert api.get(f"/v1/jobs/{job_id}").json()["priority"] == 0  # none of them changed it
+    r = patch(api, job_id, b'{"priority": 16384.0}')  # an integer, as JSON Schema says
+    assert r.status_code == 200 and r.json()["priority"] == 16384
 
 
 # -- retry ----------------------------------------------------------------------
@@ -167,7 +171,11 @@ def test_bad_names_labels_tags_and_times_are_422_naming_the_parameter(api):
     ):
         assert_problem(submit(api, **params), 422, "invalid-request", path)
     assert_problem(api.get("/v1/jobs", params={"label": "x"}), 422, "query.label")
-    assert_problem(api.get("/v1/jobs", params={"created_after": "yesterday"}), 422, "created_after")
+    for bad in ("yesterday", "4.85e16", "2026-12-15T10:00:00", "2026-02-30T00:00:00Z"):
+        r = api.get("/v1/jobs", params={"created_after": bad})
+        assert_problem(r, 422, "query.created_after", "RFC 3339")
+    r = api.get("/v1/jobs", params={"created_before": "0000-01-01T00:00:00+05:00"})
+    assert r.status_code == 200 and r.json()["jobs"] == []  # clamped to year 1
     assert api.get("/v1/jobs").json()["jobs"] == []  # nothing was queued
 
 

@@ -47,8 +47,7 @@ FUZZ_ENV = {
 # and the parser disagreeing); the 422 is still checked as the documented problem+json.
 CONFIG = """
 [[operations]]
-include-method = "POST"
-include-path = "/v1/jobs"
+include-name = "POST /v1/jobs"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "409", "413", "422", "429"]
 """
 METHODS = {"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"}

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from starlette.concurrency import run_in_threadpool
 
 from jobs.models import InvalidTransition, JobNotFound, NoFrames
@@ -36,9 +36,18 @@ class PriorityPatch(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    priority: int = Field(
-        ge=-MAX_PRIORITY, le=MAX_PRIORITY, strict=True, description="higher runs first"
-    )
+    priority: int = Field(ge=-MAX_PRIORITY, le=MAX_PRIORITY, description="higher runs first")
+
+    @field_validator("priority", mode="before")
+    @classmethod
+    def _integer(cls, value):
+        """A JSON integer, as JSON Schema counts them (``5`` or ``5.0``); not ``"5"``,
+        ``true`` or ``5.5``."""
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError("must be an integer, e.g. 10")
+        return value
 
 
 _PATCH_BODY = {
