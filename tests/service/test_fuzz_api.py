@@ -45,10 +45,13 @@ FUZZ_ENV = {
 # above, ...). positive_data_acceptance lets a 422 through on POST /v1/jobs only, and the
 # test then checks each of its errors is one of those rules (anything else is the schema
 # and the parser disagreeing); the 422 is still checked as the documented problem+json.
+# The filter below matches every POST and every operation on /v1/jobs (404: a retry of
+# an unknown job).
 CONFIG = """
 [[operations]]
-include-name = "POST /v1/jobs"
-checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "409", "413", "422", "429"]
+include-method = "POST"
+include-path = "/v1/jobs"
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "404", "409", "413", "422", "429"]
 """
 METHODS = {"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"}
 
