@@ -50,6 +50,7 @@ from jobs.housekeeping import sweep_images
 from jobs.images import ImageStore, NotOwned
 from jobs.models import Claim
 from jobs.prewarm import start_prewarm
+from jobs.routing import device_tags, parse_tags
 from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
@@ -92,6 +93,8 @@ class Worker:
     ``geometry_dir``: this host's prepared-geometry cache (``kernels.geocache``; None:
     none), bounded by ``geometry_cache_bytes``; ``device_geometry_bytes`` bounds the
     shapes the worker's renderer keeps uploaded for repeat jobs.
+    ``tags``: it claims only jobs that require no tag beyond these and its device's
+    (:mod:`jobs.routing`).
     """
 
     def __init__(
@@ -119,6 +122,7 @@ class Worker:
         geometry_dir: str | os.PathLike | None = None,
         geometry_cache_bytes: int = DEFAULT_HOST_BYTES,
         device_geometry_bytes: int = DEFAULT_DEVICE_BYTES,
+        tags: tuple[str, ...] | str = (),
     ):
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
@@ -130,6 +134,7 @@ class Worker:
         self.prewarm = None
         self.assets = assets
         self.worker_id = worker_id or _default_worker_id()
+        self.tags = parse_tags(tags)  # farm controls: plus its device's, once opened
         self.device = device
         self.lease_seconds = float(lease_seconds)
         self.poll_seconds = float(poll_seconds)
@@ -175,6 +180,11 @@ class Worker:
             log.info("worker %s: OpenCL device %s", self.worker_id, self._renderer.device_name)
         return self._renderer
 
+    @property
+    def claim_tags(self) -> tuple[str, ...]:
+        """The worker's tags and its device's (``fp64``: jobs.routing.device_tags)."""
+        return tuple(sorted({*self.tags, *device_tags(getattr(self.renderer, "device", None))}))
+
     def _reset_renderer(self) -> None:
         """After a failed render: open a fresh context for the next job."""
         if self._own_renderer:
@@ -210,7 +220,7 @@ class Worker:
         renderer = self.renderer  # open the device before taking a job
         if not self._storage.ok():
             return False
-        claim = self.store.claim(self.worker_id, self.lease_seconds)
+        claim = self.store.claim(self.worker_id, self.lease_seconds, tags=self.claim_tags)
         if claim is None:
             return False
         self._last_beat = time.monotonic()
@@ -421,6 +431,7 @@ class Worker:
                 self.worker_id,
                 lease_seconds=self.lease_seconds,
                 device=self.renderer.device_name,
+                tags=self.claim_tags,
             )
             self._registered = True
             self._last_beat = time.monotonic()
