@@ -29,6 +29,7 @@ from datetime import timedelta
 import sqlalchemy as sa
 
 from jobs.db import Database
+from jobs.defaults import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
 from jobs.images import ImageStore
 from jobs.models import JobStatus
 from jobs.schema import claims as claims_t
@@ -44,11 +45,6 @@ __all__ = [
     "sweep_images",
 ]
 
-JOB_RETENTION_SECONDS = 30 * 86400.0
-"""Finished jobs are kept this long by default (then 404)."""
-SCENE_RETENTION_SECONDS = 7 * 86400.0
-"""Succeeded jobs' scene documents are kept this long by default (the image TTL's
-default: after it neither the image nor the scene is kept)."""
 _FINISHED = [JobStatus.SUCCEEDED.value, JobStatus.FAILED.value, JobStatus.CANCELLED.value]
 
 

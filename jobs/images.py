@@ -58,6 +58,7 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 
 from jobs.db import Database
+from jobs.defaults import MAX_CONVERT_PIXELS
 from jobs.schema import images as images_t
 from jobs.schema import jobs as jobs_t
 from kernels.files import atomic_write, fsync_dir
@@ -74,10 +75,6 @@ __all__ = [
     "open_image_store",
     "parse_image_key",
 ]
-
-MAX_CONVERT_PIXELS = 4096 * 4096
-"""The most pixels :meth:`ImageStore.get_bytes` converts on demand (see the module
-docstring and ``docs/service.md`` for the memory this takes)."""
 
 
 class NotOwned(Exception):

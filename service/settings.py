@@ -25,8 +25,7 @@ from typing import Annotated
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from jobs.housekeeping import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
-from jobs.images import MAX_CONVERT_PIXELS
+from jobs.defaults import JOB_RETENTION_SECONDS, MAX_CONVERT_PIXELS, SCENE_RETENTION_SECONDS
 from kernels.scene import SceneLimits
 
 __all__ = ["Settings", "is_loopback", "token_weakness"]

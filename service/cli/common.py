@@ -8,6 +8,7 @@ never a traceback).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -26,6 +27,7 @@ __all__ = [
     "positive_float",
     "positive_int",
     "read_scene_file",
+    "renderer_settings",
 ]
 
 
@@ -60,6 +62,21 @@ def load_settings(**overrides):
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     return settings
+
+
+def renderer_settings() -> tuple[str | None, int | None]:
+    """``(device, tile_rows)`` for ``brass render`` and ``brass devices``: the settings'
+    values, as a worker gets them.
+
+    With no ``BRASS_*`` variable in the environment these are the settings'
+    defaults, both None (the renderer's own choice; ``tests/service/test_cli_imports.py``
+    checks them against :class:`service.settings.Settings`), so the settings machinery
+    (pydantic-settings) is loaded only when there is something for it to read, and a
+    bad value of any setting still exits 2 naming it."""
+    if not any(name.upper().startswith("BRASS_") for name in os.environ):
+        return None, None
+    settings = load_settings()
+    return settings.device, settings.tile_rows
 
 
 def _setting_name(loc: tuple) -> str:

@@ -1,8 +1,9 @@
 """``brass render``, ``brass devices``, ``brass schema``: the renderer on this machine.
 
 Nothing here needs the job store or the server. ``--device`` falls back to the
-``BRASS_DEVICE`` setting (read through :func:`service.cli.common.load_settings`, so a
-bad ``BRASS_*`` value exits 2 naming it).
+``BRASS_DEVICE`` setting (read through :func:`service.cli.common.renderer_settings`,
+so a bad ``BRASS_*`` value exits 2 naming it). ``brass render`` to PNG imports no
+settings, service, job store or OpenImageIO module (``tests/service/test_cli_imports.py``).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ __all__ = ["register"]
 
 def _device(args: argparse.Namespace) -> str | None:
     """``--device``, else the ``BRASS_DEVICE`` setting."""
-    return args.device if args.device is not None else common.load_settings().device
+    return args.device if args.device is not None else common.renderer_settings()[0]
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -61,12 +62,12 @@ def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     from kernels.image import write_image
     from kernels.render import Renderer, RenderError
 
-    settings = common.load_settings()  # BRASS_DEVICE and BRASS_TILE_ROWS, as a worker's
-    device = args.device if args.device is not None else settings.device
+    device, tile_rows = common.renderer_settings()  # BRASS_DEVICE, BRASS_TILE_ROWS
+    device = args.device if args.device is not None else device
     try:
         with Progress("render", enabled=not args.quiet) as bar:
             result = Renderer(device).render(scene, robust=not args.naive, progress=bar.update,
-                                             tile_rows=settings.tile_rows)  # fmt: skip
+                                             tile_rows=tile_rows)  # fmt: skip
     except RenderError as exc:
         return fail(EXIT_FAILED, f"render failed: {exc}")
     except RuntimeError as exc:  # DeviceNotFound
