@@ -1,6 +1,8 @@
 """Image output for Brass: clamp, quantise and write/read images with OpenImageIO.
 
 All image writing in the project goes through this module (spec: scene.md, "Output").
+PNG is written by :mod:`kernels.png` (zlib); OpenImageIO is imported only to write
+the other formats and to read.
 
 * Float formats (EXR, TIFF) store the unclamped linear values as float32 (pixel type
   FLOAT, not half), so float32 values round-trip exactly, including values > 1 and < 0.
@@ -47,7 +49,6 @@ import os
 import tempfile
 
 import numpy as np
-import OpenImageIO as oiio
 
 from kernels.files import atomic_write
 from kernels.formats import (
@@ -92,6 +93,9 @@ def _check_image(image) -> np.ndarray:
     return image
 
 
+_QUANTIZE_BAND = 1 << 16  # values per band of quantize (512 KiB of float64)
+
+
 def quantize(image: np.ndarray, mode: str = "round") -> np.ndarray:
     """Float (H, W, 3) linear values -> uint8 display values.
 
@@ -101,18 +105,24 @@ def quantize(image: np.ndarray, mode: str = "round") -> np.ndarray:
     """
     image = _check_image(image)
     check_quantization(mode)
-    # clamp(v, 0, 1) * 255 equals min(255, 255 * v) for v >= 0, so both modes clamp
-    # first (no overflow for huge values); clip keeps NaN, which becomes 0.
-    # NOTE: float64, in place: 255 * a float32 is exact in float64, so the rounding
-    # is the real round(255 v); working in one buffer avoids a second full-size copy
-    v = image.astype(np.float64)
-    np.clip(v, 0.0, 1.0, out=v)
-    v *= 255.0
-    if mode == "round":
-        v += 0.5
-    np.floor(v, out=v)
-    np.nan_to_num(v, copy=False, nan=0.0)
-    return v.astype(np.uint8)
+    # Both modes are floor(clamp(255 v, 0, 255) [+ 0.5]), which is 255 clamp(v, 0, 1)
+    # since rounding is monotonic and 255 * 1 is exact; fmax turns NaN into 0.
+    # Arithmetic in float64: 255 * a float32 is exact there, so the rounding is the
+    # real round(255 v). Bands of rows keep the float64 temporaries in cache; the
+    # cast to uint8 truncates, which is the floor of these non-negative values.
+    height, width, _ = image.shape
+    out = np.empty(image.shape, dtype=np.uint8)
+    band = max(1, _QUANTIZE_BAND // (3 * width))
+    buf = np.empty((min(band, height), width, 3), dtype=np.float64)
+    for top in range(0, height, band):
+        v = buf[: min(band, height - top)]
+        np.multiply(image[top : top + band], 255.0, out=v, dtype=np.float64)
+        np.fmax(v, 0.0, out=v)
+        np.fmin(v, 255.0, out=v)
+        if mode == "round":
+            v += 0.5
+        out[top : top + band] = v
+    return out
 
 
 def _check_metadata(metadata: dict | None) -> dict:
@@ -177,6 +187,15 @@ def _unpack_custom(metadata: dict) -> dict:
 
 def _write_file(path: str, image: np.ndarray, fmt: str, metadata: dict, quantization: str) -> None:
     """Write ``image`` to ``path`` (not atomic; callers use a temporary path)."""
+    if fmt == "png":  # the standard library's zlib, no OpenImageIO (kernels/png.py)
+        from kernels.png import encode_png
+
+        text = {k: v if isinstance(v, str) else str(v) for k, v in metadata.items()}
+        with open(path, "xb") as f:
+            f.write(encode_png(quantize(image, quantization), text))
+        return
+    import OpenImageIO as oiio  # imported only for the formats that need it
+
     info = FORMATS[fmt]
     height, width, _ = image.shape
     if info.is_float:
@@ -273,6 +292,8 @@ def _sniff_format(data: bytes) -> str:
 
 
 def _read_file(path: str, fmt: str) -> tuple[np.ndarray, dict]:
+    import OpenImageIO as oiio
+
     inp = oiio.ImageInput.open(path)
     if inp is None:
         raise ValueError(f"{fmt}: cannot open {path!r}: {oiio.geterror()}")
