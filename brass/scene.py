@@ -156,11 +156,12 @@ def load_scene(
 
 
 def _resolved(scene: Scene, base_dir, limits: SceneLimits | None) -> Scene:
-    from kernels.meshresolve import resolve_meshes
     from kernels.scene import Mesh
 
     if not any(isinstance(o, Mesh) and not o.resolved for o in scene.objects):
         return scene  # nothing to read: skip the mesh readers' imports
+    from kernels.meshresolve import resolve_meshes
+
     return resolve_meshes(scene, base_dir=base_dir, limits=limits)
 
 
