@@ -12,18 +12,20 @@ server, 2 a bad scene, argument or setting (named, never a traceback).
 
 ``main`` imports only the group module of the command given (``brass render``
 loads neither the server's nor the client's modules); ``brass --help`` and an
-unknown command load every group, so argparse can list them all.
+unknown command load every group, so argparse can list them all. ``run`` is the
+process's entry point (the ``brass`` script, ``python -m service``).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from service.cli.common import EXIT_USAGE, UsageError, fail
 
-__all__ = ["COMMANDS", "GROUPS", "build_parser", "main"]
+__all__ = ["COMMANDS", "GROUPS", "build_parser", "main", "run"]
 
 # The command groups in the order ``brass --help`` lists them.
 GROUPS = ("local", "server", "client")
@@ -64,3 +66,20 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except UsageError as exc:
         return fail(EXIT_USAGE, str(exc))
+
+
+def run() -> None:
+    """``brass``'s process: ``main`` on ``sys.argv``, then exit with its status.
+
+    After a command of the ``local`` group (render, devices, schema) the process ends
+    at once (``os._exit``, after flushing stdout and stderr) instead of through the
+    interpreter's teardown of numpy, pyopencl and PoCL, which took longer than the
+    rest of the exit (``docs/benchmarks.md``, "``brass render`` whole process").
+    Nothing is left to do then: the image is written, fsynced and renamed into place,
+    and those commands hold no other resource. The other commands exit normally."""
+    code = main()
+    if sys.argv[1:] and COMMANDS.get(sys.argv[1]) == "local":
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
