@@ -14,7 +14,6 @@ object space, the faces that survive the degenerate-face filter and a stable
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from functools import cache
 from itertools import chain
@@ -269,6 +268,8 @@ class MeshArrays:
 
 def shape_key(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray | None) -> str:
     """``inline:<sha256>`` of the arrays in a fixed dtype and byte order."""
+    import hashlib  # here: loading OpenSSL's hashes is wasted on scenes without meshes
+
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(vertices, "<f8").tobytes())
     h.update(b"|faces|")

@@ -76,9 +76,16 @@ def run() -> None:
     interpreter's teardown of numpy, pyopencl and PoCL, which took longer than the
     rest of the exit (``docs/benchmarks.md``, "``brass render`` whole process").
     Nothing is left to do then: the image is written, fsynced and renamed into place,
-    and those commands hold no other resource. The other commands exit normally."""
+    and those commands hold no other resource. The other commands exit normally.
+
+    Those commands also run with pydantic's plugins off (``PYDANTIC_DISABLE_PLUGINS``,
+    unless the environment sets it): looking for plugins reads the metadata of
+    every installed distribution when the first scene model is built."""
+    local = bool(sys.argv[1:]) and COMMANDS.get(sys.argv[1]) == "local"
+    if local:
+        os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
     code = main()
-    if sys.argv[1:] and COMMANDS.get(sys.argv[1]) == "local":
+    if local:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
