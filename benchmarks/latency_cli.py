@@ -1,6 +1,6 @@
 """``brass render`` of the 1080p seed against POV-Ray's, whole process, alternating.
 
-    python -m benchmarks.latency_cli [--runs 15] [--quick]
+    python -m benchmarks.latency_cli [--runs 15] [--quick] [--baseline DIR]
 
 The seed is ``examples/brass-sphere.json`` at 1920×1080, 1 spp, written to PNG.
 Each round runs one ``brass render`` process (this interpreter, ``-m service``, as
@@ -8,6 +8,8 @@ the ``brass`` script does, ``-q``, no ``BRASS_*`` variable) and one ``povray``
 process of the same scene (:mod:`benchmarks.peers.povray`, 2 threads, its PNG
 written), one after the other, after a warm-up of each (PoCL's program cache
 filled). Times are wall clock around each process: median and 95th percentile.
+``--baseline DIR`` adds a third process to each round: ``brass render`` from
+another checkout (``git archive COMMIT | tar -x -C DIR``), for a before and after.
 
 Then the breakdown: the same command in a process whose steps are timed
 (:data:`_PHASES`: the modules ``brass render`` loads are imported first, group by
@@ -20,6 +22,7 @@ POV-Ray's whole process.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -87,17 +90,17 @@ service.cli.run()
 """
 
 
-def clean_env() -> dict[str, str]:
+def clean_env(root: Path = ROOT) -> dict[str, str]:
     """This environment without ``BRASS_*`` (a user's plain ``brass render``)."""
     env = {k: v for k, v in os.environ.items() if not k.upper().startswith("BRASS_")}
-    return {**env, "PYTHONPATH": str(ROOT)}
+    return {**env, "PYTHONPATH": str(root)}
 
 
-def brass_process(scene_path: Path, out: Path) -> float:
-    """Seconds of one whole ``brass render`` process."""
+def brass_process(scene_path: Path, out: Path, root: Path = ROOT) -> float:
+    """Seconds of one whole ``brass render`` process of the checkout at ``root``."""
     cmd = [sys.executable, "-m", "service", "render", str(scene_path), "-o", str(out), "-q"]
     t = time.monotonic()
-    subprocess.run(cmd, check=True, capture_output=True, cwd=ROOT, env=clean_env())
+    subprocess.run(cmd, check=True, capture_output=True, cwd=root, env=clean_env(root))
     return time.monotonic() - t
 
 
@@ -145,7 +148,7 @@ def p95(values: list[float]) -> float:
 
 
 def run(quick: bool = False, runs: int | None = None, breakdown_runs: int | None = None,
-        log=print) -> str:  # fmt: skip
+        log=print, baseline: Path | None = None) -> str:  # fmt: skip
     """The benchmark as a markdown section (also logged as it goes)."""
     runs = runs or (5 if quick else 15)
     breakdown_runs = breakdown_runs or (3 if quick else 5)
@@ -156,33 +159,47 @@ def run(quick: bool = False, runs: int | None = None, breakdown_runs: int | None
         scene_path = Path(tmp, "seed.json")
         scene_path.write_text(json.dumps(scene.model_dump(mode="json")))
         out = Path(tmp, "out.png")
-        brass_process(scene_path, out)  # warm-up: PoCL's cache filled
+        brass_process(scene_path, out)  # warm-ups: PoCL's cache filled
         povray.render(scene)
-        brass, pov = [], []
+        if baseline is not None:
+            brass_process(scene_path, out, baseline)
+        brass, pov, before = [], [], []
         for i in range(runs):
             brass.append(brass_process(scene_path, out))
             pov.append(povray.render(scene).wall_seconds)
-            log(f"round {i + 1}/{runs}: brass render {_fmt(brass[-1])}, povray {_fmt(pov[-1])}")
+            if baseline is not None:
+                before.append(brass_process(scene_path, out, baseline))
+            log(f"round {i + 1}/{runs}: brass render {_fmt(brass[-1])}, povray {_fmt(pov[-1])}"
+                + (f", baseline {_fmt(before[-1])}" if before else ""))  # fmt: skip
         phases = [brass_phases(scene_path, out, Path(tmp, "report.json"))
                   for _ in range(breakdown_runs)]  # fmt: skip
     load_after = os.getloadavg()[0]
-    return _report(brass, pov, phases, load_before, load_after, time.monotonic() - started)
+    seconds = time.monotonic() - started
+    return _report(brass, pov, before, phases, (load_before, load_after, seconds), baseline)
 
 
-def _report(brass, pov, phases, load_before, load_after, seconds) -> str:
+def _report(brass, pov, before, phases, when, baseline) -> str:
+    load_before, load_after, seconds = when
     med_b, med_p = statistics.median(brass), statistics.median(pov)
     ratio = med_b / med_p
     verdict = "PASS" if ratio <= TARGET else "MISS"
+    third = f", then `brass render` of {baseline}" if before else ""
     lines = [
-        f"{len(brass)} rounds, each a `brass render` process then a `povray` process; "
+        f"{len(brass)} rounds, each a `brass render` process then a `povray` process{third}; "
         f"load average {load_before:.1f} before, {load_after:.1f} after; "
         f"{povray.version()}, 2 threads; whole run {seconds:.0f} s.",
         "",
-        "| whole process, 1920×1080 seed to PNG | median | p95 | min |",
-        "|---|---|---|---|",
-        f"| `brass render` | {_fmt(med_b)} | {_fmt(p95(brass))} | {_fmt(min(brass))} |",
-        f"| `povray` | {_fmt(med_p)} | {_fmt(p95(pov))} | {_fmt(min(pov))} |",
-        f"| ratio (medians) | {ratio:.2f}× | | {min(brass) / min(pov):.2f}× (minima) |",
+        "| whole process, 1920×1080 seed to PNG | median | p95 | min | ÷ POV-Ray (medians) |",
+        "|---|---|---|---|---|",
+        f"| `brass render` | {_fmt(med_b)} | {_fmt(p95(brass))} | {_fmt(min(brass))} | "
+        f"{ratio:.2f}× |",
+    ]
+    if before:
+        med_o = statistics.median(before)
+        lines.append(f"| `brass render`, baseline | {_fmt(med_o)} | {_fmt(p95(before))} | "
+                     f"{_fmt(min(before))} | {med_o / med_p:.2f}× |")  # fmt: skip
+    lines += [
+        f"| `povray` | {_fmt(med_p)} | {_fmt(p95(pov))} | {_fmt(min(pov))} | 1.00× |",
         "",
         f"Target `brass render` ≤ {TARGET}× POV-Ray's whole process: **{verdict}** ({ratio:.2f}×).",
         "",
@@ -204,11 +221,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="5 rounds, 3 timed processes")
     ap.add_argument("--runs", type=int, help="rounds (default 15)")
     ap.add_argument("--breakdown-runs", type=int, help="timed processes (default 5)")
+    ap.add_argument("--baseline", type=Path, help="also time brass render of this checkout")
     args = ap.parse_args(argv)
     if not povray.available():
         print("povray is not installed (bash benchmarks/peers/install.sh)", file=sys.stderr)
         return 1
-    print(run(args.quick, args.runs, args.breakdown_runs, log=lambda s: print(s, file=sys.stderr)))
+    log = functools.partial(print, file=sys.stderr)
+    print(run(args.quick, args.runs, args.breakdown_runs, log, args.baseline))
     return 0
 
 
