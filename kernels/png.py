@@ -9,9 +9,9 @@ and ``IEND``. Every row uses filter 0 (none): on renders it compressed within 3 
 libpng's adaptive filters at zlib level 6, in a third of the time.
 
 Metadata values are strings (PNG text has no types). A value that Latin-1 cannot
-hold goes into an ``iTXt`` chunk (UTF-8); a key must be 1 to 79 Latin-1 characters
-without leading, trailing or double spaces (the PNG keyword rule), and neither key
-nor value may hold a NUL character.
+hold goes into an ``iTXt`` chunk (UTF-8); a key must be 1 to 79 printable Latin-1
+characters without leading, trailing or double spaces (the PNG keyword rule), and a
+value may not hold a NUL character.
 """
 
 from __future__ import annotations
@@ -48,10 +48,11 @@ def _keyword(key: str) -> bytes:
         raw = key.encode("latin-1")
     except UnicodeEncodeError:
         raw = b""
-    if not 1 <= len(raw) <= 79 or b"\0" in raw or key != key.strip() or "  " in key:
+    printable = all(32 <= b <= 126 or b >= 161 for b in raw)
+    if not (1 <= len(raw) <= 79 and printable) or key != key.strip() or "  " in key:
         raise ValueError(
-            f"png: metadata key {key!r} is not a PNG keyword: use 1 to 79 Latin-1 "
-            "characters without a NUL, leading, trailing or double spaces"
+            f"png: metadata key {key!r} is not a PNG keyword: use 1 to 79 printable "
+            "Latin-1 characters without leading, trailing or double spaces"
         )
     return raw
 

@@ -28,7 +28,9 @@ def test_text_and_international_text_round_trip():
         assert back[key] == value
 
 
-@pytest.mark.parametrize("key", ["", " lead", "trail ", "two  spaces", "k" * 80, "✓", "a\0b"])
+@pytest.mark.parametrize(
+    "key", ["", " lead", "trail ", "two  spaces", "k" * 80, "✓", "a\0b", "a\nb"]
+)
 def test_a_key_png_cannot_hold_is_refused_naming_it(key):
     with pytest.raises(ValueError, match="PNG keyword"):
         encode_png(_pixels(), {key: "v"})
