@@ -1,0 +1,26 @@
+"""benchmarks.latency_cli's timed brass render process: its steps account for the whole."""
+
+from __future__ import annotations
+
+import json
+
+from benchmarks.latency_cli import brass_phases, p95
+from tests.conftest import EXAMPLES
+
+
+def test_the_steps_of_a_timed_brass_render_add_up_to_the_process(tmp_path):
+    doc = json.loads((EXAMPLES / "brass-sphere.json").read_text())
+    doc["camera"].update(width=64, height=36)
+    scene = tmp_path / "seed.json"
+    scene.write_text(json.dumps(doc))
+    out = tmp_path / "out.png"
+    steps = brass_phases(scene, out, tmp_path / "report.json")
+    assert out.exists()
+    whole = steps.pop("whole process")
+    assert all(v >= 0 for v in steps.values()), steps
+    # What is not a step: the few statements that install the timers.
+    assert 0 <= whole - sum(steps.values()) < 0.005
+
+
+def test_p95_is_the_95th_percentile():
+    assert p95([float(i) for i in range(1, 101)]) == 95.05
