@@ -124,10 +124,8 @@ def brass_phases(scene_path: Path, out: Path, report: Path) -> dict[str, float]:
         "parse the scene": spent["parse"],
         "OpenCL platform, device, context, queue": spent["context"],
         "program (PoCL's cache)": spent["program"],
-        "pack, BVH, arguments": stats["render_seconds"]
-        - stats["kernel_seconds"]
-        - spent["program"],
-        "kernel (first launch in the process), read-back": stats["kernel_seconds"],
+        "pack, BVH": stats["render_seconds"] - stats["kernel_seconds"] - spent["program"],
+        "arguments, kernel (first launch in the process), read-back": stats["kernel_seconds"],
         "quantise": quantize,
         "PNG encode (zlib)": encode,
         "write, fsync, rename": spent["write"] - quantize - encode,

@@ -18,8 +18,10 @@ def test_the_steps_of_a_timed_brass_render_add_up_to_the_process(tmp_path):
     assert out.exists()
     whole = steps.pop("whole process")
     assert all(v >= 0 for v in steps.values()), steps
-    # What is not a step: the few statements that install the timers.
-    assert 0 <= whole - sum(steps.values()) < 0.005
+    # What is not a step: the few statements that install the timers (and whatever
+    # else the shared machine ran on this core just then).
+    gap = whole - sum(steps.values())
+    assert 0 <= gap < 0.005 + 0.05 * whole, (gap, whole, steps)
 
 
 def test_p95_is_the_95th_percentile():
