@@ -27,6 +27,7 @@ import sqlalchemy as sa
 
 from jobs.schema import jobs as jobs_t
 from jobs.schema import workers as workers_t
+from jobs.tags import MAX_TAGS, TAG, _items, parse_tags
 
 __all__ = [
     "FP64",
@@ -47,47 +48,16 @@ __all__ = [
     "waiting_reason",
 ]
 
-TAG = re.compile(r"[a-z0-9][a-z0-9_.-]{0,31}")
-"""A tag (and a label key): lowercase letters, digits, ``_ . -``; 1 to 32 characters."""
 LABEL_VALUE = re.compile(r"[A-Za-z0-9_.:/@+-]{0,64}")
 """A label value: up to 64 of letters, digits and ``_ . : / @ + -`` (no comma, no space)."""
 # The same rules as OpenAPI patterns (the API's query parameters declare them).
 TAG_PATTERN = "^" + TAG.pattern + "$"
 LABEL_PATTERN = "^" + TAG.pattern + "=" + LABEL_VALUE.pattern + "$"
 NAME_PATTERN = "^[^\\x00-\\x1f\\x7f]*$"
-MAX_TAGS = 16
 MAX_LABELS = 16
 MAX_NAME = 200
 FP64 = "fp64"
 """The tag a worker adds by itself when its device computes in double precision."""
-
-
-def parse_tags(
-    values: str | Iterable[str] | None, *, what: str = "tags", split: bool = True
-) -> tuple[str, ...]:
-    """Tags (a string, or several; each comma-separated, spaces around ignored, unless
-    ``split`` is False: then each value is one tag exactly) as a sorted tuple without
-    repeats; ``ValueError`` naming the bad tag and the rule."""
-    if values is None:
-        return ()
-    if isinstance(values, str):
-        values = [values]
-    tags = set(_items(values, split))
-    for t in sorted(tags):
-        if not TAG.fullmatch(t):
-            raise ValueError(
-                f"{what}: {t[:40]!r} is not a tag: use 1 to 32 of a-z 0-9 _ . - "
-                "(starting with a letter or digit)"
-            )
-    if len(tags) > MAX_TAGS:
-        raise ValueError(f"{what}: {len(tags)} tags, at most {MAX_TAGS}")
-    return tuple(sorted(tags))
-
-
-def _items(values: Iterable[str], split: bool) -> list[str]:
-    if not split:
-        return list(values)
-    return [item.strip() for v in values for item in v.split(",") if item.strip()]
 
 
 def encode_tags(tags: Iterable[str]) -> str:

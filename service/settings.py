@@ -26,6 +26,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from jobs.defaults import JOB_RETENTION_SECONDS, MAX_CONVERT_PIXELS, SCENE_RETENTION_SECONDS
+from jobs.tags import parse_tags
 from kernels.geocache import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.scene import SceneLimits
 
@@ -245,9 +246,6 @@ class Settings(BaseSettings):
     @field_validator("worker_tags", mode="after")
     @classmethod
     def _check_tags(cls, value: list[str]) -> list[str]:
-        # Imported here: jobs.routing loads SQLAlchemy, which reading settings must not.
-        from jobs.routing import parse_tags
-
         return list(parse_tags(value, what="worker_tags"))
 
     @field_validator("allowed_hosts", "worker_tags", mode="before")
