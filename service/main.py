@@ -26,7 +26,7 @@ from jobs.store import JobStore
 from kernels.scene import Scene
 from service import guards
 from service.api.deps import AuthDep
-from service.api.routes import assets, health, jobs, metrics, workers
+from service.api.routes import assets, dashboard, health, jobs, metrics, workers
 from service.metrics import RenderTotals
 from service.problems import install_handlers
 from service.schemas import ProblemOut, problem_responses
@@ -196,9 +196,11 @@ def create_app(
     v1.include_router(jobs.router)
     v1.include_router(workers.router)
     v1.include_router(assets.router)
+    v1.include_router(dashboard.stats)
     app.include_router(v1)
     app.include_router(health.router)
     app.include_router(metrics.router)
     _docs_pages(app)
+    app.include_router(dashboard.pages)
     app.openapi = _openapi(app)
     return app

@@ -322,7 +322,7 @@ def test_openapi_asks_for_a_token_only_when_the_server_has_one(make_api):
             assert "securitySchemes" not in doc.get("components", {})
         else:
             v1 = {f"{m} {p}" for p, m, op in ops if p.startswith("/v1/")}
-            assert secured == v1 == with_401 and len(v1) == 9
+            assert secured == v1 == with_401 and len(v1) == 10
             assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
         assert all("422" in op["responses"] for _, _, op in ops)  # unknown parameters
 

@@ -123,6 +123,8 @@ def test_workers_health_metrics_validate(api, checker):
     checker.check(api.get("/v1/workers", params={"state": "bogus"}), 422)
     checker.check(api.get("/healthz"), 200)
     checker.check(api.get("/metrics"), 200)
+    checker.check(api.get("/v1/stats/queue"), 200)
+    checker.check(api.get("/v1/stats/queue", params={"minutes": "5"}), 422)
 
 
 MESH = (ROOT / "examples" / "meshes" / "icosphere.ply").read_bytes()
@@ -150,6 +152,7 @@ def test_limits_and_auth_problems_validate(make_api):
     checker.check(submit(api), 401)
     checker.check(api.get(f"/v1/jobs/{'0' * 32}"), 401)
     checker.check(api.get("/v1/workers"), 401)
+    checker.check(api.get("/v1/stats/queue"), 401)
     checker.check(api.post("/v1/assets", content=MESH, headers={"Content-Type": "model/ply"}), 401)
     checker.check(submit(api, headers=auth), 413)
     api = make_api(max_asset_bytes=64)
@@ -176,6 +179,7 @@ def test_every_operation_is_exercised(make_api):
         ("delete", "/v1/jobs/{job_id}"),
         ("get", "/v1/jobs/{job_id}/image"),
         ("get", "/v1/workers"),
+        ("get", "/v1/stats/queue"),
         ("post", "/v1/assets"),
         ("get", "/v1/assets/{asset_id}"),
         ("head", "/v1/assets/{asset_id}"),

@@ -1,0 +1,236 @@
+"""The dashboard at ``/``: its files come from the package under a strict policy,
+the queue panel's numbers come from the job store, and in Debian's headless chromium
+against a real ``brass serve`` (uvicorn, a worker process, SQLite) the page shows
+submitted jobs finish with their thumbnails, cancels a job, lists the worker, and
+asks for the token once without ever putting it in a URL.
+
+``BRASS_SCREENSHOTS=docs/img`` keeps the browser tests' screenshots there.
+"""
+
+from __future__ import annotations
+
+import html.parser
+import os
+import secrets
+import shutil
+import time
+import urllib.parse
+from pathlib import Path
+
+import pytest
+
+from tests.service.conftest import JSON, example, wait_job
+from tests.service.test_docs_pages import _blocked, _started, browser  # noqa: F401
+
+STRONG = secrets.token_urlsafe(32)
+SHOTS_ENV = "BRASS_SCREENSHOTS"
+
+
+class _Refs(html.parser.HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.urls: list[str] = []
+        self.inline: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        values = dict(attrs)
+        self.urls += [v for k, v in attrs if k in ("src", "href") and v and not v.startswith("#")]
+        if tag == "script" and "src" not in values:
+            self.inline.append(tag)
+        self.inline += [f"{tag} {k}" for k, _ in attrs if k == "style" or k.startswith("on")]
+
+
+def _policy(response) -> dict[str, str]:
+    header = response.headers["content-security-policy"]
+    return dict(d.strip().split(" ", 1) for d in header.split(";"))
+
+
+def test_the_page_and_its_files_are_served_from_the_package_with_a_strict_policy(make_api):
+    api = make_api(host="0.0.0.0", token=STRONG, allowed_hosts=["localhost"])
+    page = api.get("/")  # no token: the page holds no data
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    refs = _Refs()
+    refs.feed(page.text)
+    assert not refs.inline, refs.inline  # the policy would refuse them
+    assert sorted(refs.urls) == ["dashboard/app.css", "dashboard/app.js", "dashboard/icon.svg"]
+    for url in refs.urls:
+        got = api.get("/" + url)
+        assert got.status_code == 200 and got.content, url
+        text = got.text.replace('xmlns="http://www.w3.org/2000/svg"', "")  # a name, not a URL
+        assert "http://" not in text and "https://" not in text, url  # no CDN
+        assert _policy(got) == _policy(page)
+    policy = _policy(page)
+    assert policy["default-src"] == "'none'" and policy["script-src"] == "'self'"
+    assert policy["style-src"] == "'self'" and policy["img-src"] == "'self' blob:"
+    assert policy["connect-src"] == "'self'"
+    for name in ("index.html", "../main.py", "app.py", "%2e%2e%2fmain.py"):
+        assert api.get(f"/dashboard/{name}").status_code == 404, name
+    assert api.get("/v1/stats/queue").status_code == 401  # the data needs the token
+
+
+def test_queue_stats_count_the_queue_and_the_last_hour_by_outcome(api):
+    body = example("spheres-floor.json", 16, 12)
+    ids = [api.post("/v1/jobs", json=body).json()["id"] for _ in range(3)]
+    assert api.delete(f"/v1/jobs/{ids[0]}").status_code == 200
+    stats = api.get("/v1/stats/queue").json()
+    assert stats["depth"] == 2 and stats["running"] == 0
+    assert stats["window_minutes"] == 60 == len(stats["finished"])
+    assert stats["finished"][-1] == {"succeeded": 0, "failed": 0, "cancelled": 1}
+    assert sum(sum(m.values()) for m in stats["finished"][:-1]) == 0
+    assert stats["as_of"].endswith("Z")
+
+
+# --- in a real browser
+
+
+def _wait(driver, condition, timeout: float = 90.0):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    return WebDriverWait(driver, timeout, poll_frequency=0.2).until(condition)
+
+
+def _js(driver, script: str):
+    return driver.execute_script(script)
+
+
+def _shot(driver, name: str, tmp_path: Path) -> None:
+    path = tmp_path / f"{name}.png"
+    assert driver.save_screenshot(str(path))
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    if os.environ.get(SHOTS_ENV):
+        shutil.copy(path, Path(os.environ[SHOTS_ENV]) / f"{name}.png")
+
+
+# Routes the page probes for and does without (404) where this server has none yet.
+PROBED = ("/v1/events - ", "/frames - ")
+
+
+def _no_errors(driver) -> None:
+    blocked, errors = _blocked(driver)
+    errors = [e for e in errors if not (any(p in e for p in PROBED) and "404" in e)]
+    assert not blocked and not errors, (blocked, errors)
+
+
+def _submit(client, doc: dict, priority: int = 0) -> str:
+    r = client.post("/v1/jobs", json=doc, headers=JSON, params={"priority": priority})
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(browser, server, tmp_path):  # noqa: F811
+    http = server.client()
+    scenes = [("spheres-floor.json", 2), ("mirrors.json", 0), ("brass-sphere.json", 1)]
+    ids = [_submit(http, example(name, 160, 120), p) for name, p in scenes]
+    _started(browser), _blocked(browser)
+    browser.get(server.url + "/")
+    for job_id in ids:
+        row = f"tr[data-job-id='{job_id}'][data-status='succeeded']"
+        _wait(browser, lambda d, row=row: d.find_elements("css selector", row))
+    # every thumbnail loaded (from a blob: URL the page fetched with fetch())
+    loaded = f"""return {ids!r}.map(id => {{
+        const img = document.querySelector(`img[data-thumb="${{id}}"]`);
+        return img && img.complete && img.naturalWidth > 0 && img.src.startsWith("blob:");
+    }})"""
+    _wait(browser, lambda d: all(_js(d, loaded)))
+    assert _js(browser, "return document.querySelector('#queue-finished').textContent") != "0"
+    # sort by priority: the highest first after two clicks (descending)
+    _js(browser, "document.querySelector(\"th[data-sort='priority']\").click()")
+    first = "return document.querySelector('#jobs tbody tr').dataset.jobId"
+    _wait(browser, lambda d: _js(d, first) == ids[0])
+    _shot(browser, "dashboard-jobs", tmp_path)
+    # the status filter asks the server for one status only
+    browser.find_element("css selector", "#status-filter option[value='failed']").click()
+    _wait(browser, lambda d: d.find_elements("css selector", "#jobs td.empty"))
+
+    job = wait_job(http, ids[0])
+    browser.get(f"{server.url}/#/jobs/{ids[0]}")
+    image = "const i = document.getElementById('job-image'); return !!i && i.naturalWidth"
+    _wait(browser, lambda d: _js(d, image))
+    assert _js(browser, image) == 160
+    kernel = browser.find_element("css selector", "#job-stats tr[data-key='kernel'] td").text
+    assert kernel == job["stats"]["kernel"]
+    formats = [
+        b.get_attribute("data-format") for b in browser.find_elements("css selector", ".format")
+    ]
+    assert formats == ["png", "exr", "tiff", "jpg"]
+    assert not browser.find_element("css selector", "#retry").is_enabled()  # succeeded
+    _shot(browser, "dashboard-job", tmp_path)
+    _no_errors(browser)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_cancel_on_a_queued_jobs_page_cancels_it(browser, server, heavy_doc):  # noqa: F811
+    http = server.client()
+    running = _submit(http, heavy_doc)
+    queued = _submit(http, heavy_doc)
+    try:
+        browser.get(f"{server.url}/#/jobs/{queued}")
+        _wait(browser, lambda d: d.find_elements("css selector", "#job[data-status='queued']"))
+        browser.find_element("css selector", "#cancel").click()
+        status = "return document.getElementById('job-status')?.textContent"
+        _wait(browser, lambda d: _js(d, status) == "cancelled")
+        assert http.get(f"/v1/jobs/{queued}").json()["status"] == "cancelled"
+        assert not browser.find_element("css selector", "#cancel").is_enabled()
+        assert browser.find_element("css selector", "#retry").is_enabled()
+    finally:
+        http.delete(f"/v1/jobs/{running}")
+        http.delete(f"/v1/jobs/{queued}")
+    _no_errors(browser)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_workers_page_lists_the_worker(browser, server, tmp_path):  # noqa: F811
+    http = server.client()
+    wait_job(http, _submit(http, example("spheres-floor.json", 32, 24)))
+    (worker,) = http.get("/v1/workers", params={"state": "active"}).json()["workers"]
+    browser.get(f"{server.url}/#/workers")
+    row = f"tr[data-worker-id='{worker['id']}'][data-state='active']"
+    _wait(browser, lambda d: d.find_elements("css selector", row))
+    cells = [c.text for c in browser.find_elements("css selector", f"{row} td")]
+    assert cells[1] == worker["host"] and cells[2] == (worker["device"] or "—")
+    assert int(cells[6]) >= 1 and cells[7].endswith("s ago")
+    _shot(browser, "dashboard-workers", tmp_path)
+    _no_errors(browser)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_token_is_asked_once_kept_in_session_storage_and_never_in_a_url(
+    browser,  # noqa: F811
+    start_server,
+    tmp_path,
+):
+    server = start_server(tmp_path / "secured", token=STRONG, args=("--access-log",))
+    http = server.client()
+    job_id = _submit(http, example("spheres-floor.json", 48, 36))
+    wait_job(http, job_id)
+    _started(browser), _blocked(browser)
+    browser.get(server.url + "/")
+    _wait(browser, lambda d: d.find_element("id", "token-panel").is_displayed())
+    browser.find_element("id", "token-input").send_keys(STRONG)
+    browser.find_element("id", "token-submit").click()
+    thumb = f"const i = document.querySelector('img[data-thumb=\"{job_id}\"]'); return !!i && i.naturalWidth"
+    _wait(browser, lambda d: _js(d, thumb))
+    assert _js(browser, "return sessionStorage.getItem('brass.token')") == STRONG
+    assert not browser.find_element("id", "token-panel").is_displayed()
+    # a reload and another page: the token is not asked again
+    browser.get(f"{server.url}/#/workers")
+    browser.refresh()
+    _wait(browser, lambda d: d.find_elements("css selector", "#workers tbody tr[data-worker-id]"))
+    assert not browser.find_element("id", "token-panel").is_displayed()
+    time.sleep(1)  # a poll or two more
+    urls = [
+        *_started(browser),
+        *_js(browser, "return performance.getEntriesByType('resource').map(e => e.name)"),
+    ]
+    assert any("/v1/jobs" in u for u in urls) and any("/v1/workers" in u for u in urls)
+    quoted = urllib.parse.quote(STRONG, safe="")
+    assert not [u for u in urls if STRONG in u or quoted in u]
+    log = server.output()  # uvicorn's access log: every request line the server saw
+    assert STRONG not in log and quoted not in log
+    assert '"GET /v1/workers HTTP/1.1" 200' in log
+    assert '"GET /v1/jobs?limit=100 HTTP/1.1" 401' in log  # the page's first, tokenless try
