@@ -180,7 +180,8 @@
     for (;;) {
       const { value, done } = await reader.read();
       if (done) return;
-      buffer += decoder.decode(value, { stream: true });
+      // sse-starlette ends lines with CRLF; the format allows CR, LF or CRLF
+      buffer = (buffer + decoder.decode(value, { stream: true })).replace(/\r\n?/g, "\n");
       let end;
       while ((end = buffer.indexOf("\n\n")) >= 0) {
         const block = buffer.slice(0, end);
@@ -261,7 +262,7 @@
     const f = job.frames;
     if (f && typeof f === "object" && "total" in f) return `${f.done ?? 0} / ${f.total}`;
     if (typeof job.frames_total === "number") return `${job.frames_done ?? 0} / ${job.frames_total}`;
-    return "1";
+    return "—"; // the server's job JSON does not count frames
   }
 
   function labelsOf(job) {
@@ -572,7 +573,8 @@
     if (framesMissing) return null;
     const r = await api(job.links.frames || `${job.links.self}/frames`);
     if (r.status === 404 || r.status === 405) {
-      framesMissing = r.status === 405 || !(await r.text()).includes(job.id);
+      // a missing route, not a missing job: stop asking
+      framesMissing = r.status === 405 || !(await r.text()).includes("job-not-found");
       return null;
     }
     if (!r.ok) return null;

@@ -119,7 +119,12 @@ def _submit(client, doc: dict, priority: int = 0) -> str:
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(browser, server, tmp_path):  # noqa: F811
+def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
+    browser,  # noqa: F811
+    server,
+    heavy_doc,
+    tmp_path,
+):
     http = server.client()
     scenes = [("spheres-floor.json", 2), ("mirrors.json", 0), ("brass-sphere.json", 1)]
     ids = [_submit(http, example(name, 160, 120), p) for name, p in scenes]
@@ -135,14 +140,34 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(browser, s
     }})"""
     _wait(browser, lambda d: all(_js(d, loaded)))
     assert _js(browser, "return document.querySelector('#queue-finished').textContent") != "0"
-    # sort by priority: the highest first after two clicks (descending)
+    # sort by priority, highest first
     _js(browser, "document.querySelector(\"th[data-sort='priority']\").click()")
     first = "return document.querySelector('#jobs tbody tr').dataset.jobId"
     _wait(browser, lambda d: _js(d, first) == ids[0])
-    _shot(browser, "dashboard-jobs", tmp_path)
-    # the status filter asks the server for one status only
-    browser.find_element("css selector", "#status-filter option[value='failed']").click()
-    _wait(browser, lambda d: d.find_elements("css selector", "#jobs td.empty"))
+    # a running job's progress moves in the table; a cancelled one shows so
+    running = _submit(http, heavy_doc, -1)
+    cancelled = _submit(http, heavy_doc, -2)
+    try:
+        http.delete(f"/v1/jobs/{cancelled}")
+        row = f"tr[data-job-id='{running}'][data-status='running']"
+        _wait(browser, lambda d: d.find_elements("css selector", row))
+        shown = f'return +document.querySelector("{row} progress")?.value'
+        _wait(browser, lambda d: 0 < (_js(d, shown) or 0) < 1)
+        _wait(
+            browser,
+            lambda d: d.find_elements(
+                "css selector", f"tr[data-job-id='{cancelled}'][data-status='cancelled']"
+            ),
+        )
+        _shot(browser, "dashboard-jobs", tmp_path)
+    finally:
+        http.delete(f"/v1/jobs/{running}")
+    # the status filter asks the server for one status only; the text filter is local
+    browser.find_element("css selector", "#status-filter option[value='cancelled']").click()
+    rows = "return [...document.querySelectorAll('#jobs tbody tr')].map(r => r.dataset.jobId)"
+    _wait(browser, lambda d: _js(d, rows) == [running, cancelled])
+    browser.find_element("id", "text-filter").send_keys(cancelled[:10])
+    _wait(browser, lambda d: _js(d, rows) == [cancelled])
 
     job = wait_job(http, ids[0])
     browser.get(f"{server.url}/#/jobs/{ids[0]}")
@@ -183,16 +208,35 @@ def test_cancel_on_a_queued_jobs_page_cancels_it(browser, server, heavy_doc):  #
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_the_workers_page_lists_the_worker(browser, server, tmp_path):  # noqa: F811
+def test_the_workers_page_lists_the_workers_and_marks_a_lost_one(
+    browser,  # noqa: F811
+    server,
+    start_worker,
+    tmp_path,
+):
+    """A second worker on the server's SQLite file, killed: silent past its lease
+    (3 s here), it is shown lost beside the server's own, active worker."""
     http = server.client()
     wait_job(http, _submit(http, example("spheres-floor.json", 32, 24)))
     (worker,) = http.get("/v1/workers", params={"state": "active"}).json()["workers"]
+    database = f"sqlite:///{(server.data_dir / 'brass.db').resolve()}"
+    doomed = start_worker(database, tmp_path / "doomed")
+    deadline = time.monotonic() + 60
+    while len(http.get("/v1/workers", params={"state": "active"}).json()["workers"]) < 2:
+        assert time.monotonic() < deadline and doomed.proc.poll() is None, doomed.output()
+        time.sleep(0.2)
+    doomed.proc.kill()
+    doomed.proc.wait()
     browser.get(f"{server.url}/#/workers")
     row = f"tr[data-worker-id='{worker['id']}'][data-state='active']"
     _wait(browser, lambda d: d.find_elements("css selector", row))
     cells = [c.text for c in browser.find_elements("css selector", f"{row} td")]
     assert cells[1] == worker["host"] and cells[2] == (worker["device"] or "—")
     assert int(cells[6]) >= 1 and cells[7].endswith("s ago")
+    _wait(browser, lambda d: d.find_elements("css selector", "tr.lost[data-state='lost']"))
+    (marked,) = browser.find_elements("css selector", "tr[data-state='lost']")
+    assert f":{doomed.proc.pid}:" in marked.get_attribute("data-worker-id")
+    assert marked.find_element("css selector", ".state-lost").text == "LOST"
     _shot(browser, "dashboard-workers", tmp_path)
     _no_errors(browser)
 
