@@ -502,6 +502,13 @@
     );
   }
 
+  function statText(value) {
+    if (typeof value === "number" && !Number.isInteger(value)) return value.toPrecision(4);
+    if (Array.isArray(value) && value.length === 0) return "—";
+    if (value !== null && typeof value === "object") return JSON.stringify(value);
+    return String(value);
+  }
+
   function statsTable(job) {
     const rows = [
       ["status", job.status],
@@ -515,7 +522,7 @@
     if (job.name) rows.splice(0, 0, ["name", job.name]);
     if (labelsOf(job).length) rows.push(["labels", labelsOf(job).join(", ")]);
     for (const [key, value] of Object.entries(job.stats || {})) {
-      rows.push([key, typeof value === "number" && !Number.isInteger(value) ? value.toPrecision(4) : String(value)]);
+      rows.push([key, statText(value)]);
     }
     return el(
       "table",

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.service.conftest import JSON, example, wait_job
+from tests.service.conftest import JSON, example, heavy_scene, wait_job
 from tests.service.test_docs_pages import _blocked, _started, browser  # noqa: F401
 
 STRONG = secrets.token_urlsafe(32)
@@ -83,6 +83,13 @@ def test_queue_stats_count_the_queue_and_the_last_hour_by_outcome(api):
 # --- in a real browser
 
 
+@pytest.fixture(scope="module")
+def long_doc(heavy_doc) -> dict:
+    """About four times heavy_doc: running for several of the page's 2 s polls."""
+    camera = heavy_doc["camera"]
+    return heavy_scene(camera["width"] * 2, camera["height"] * 2)
+
+
 def _wait(driver, condition, timeout: float = 90.0):
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -122,12 +129,13 @@ def _submit(client, doc: dict, priority: int = 0) -> str:
 def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     browser,  # noqa: F811
     server,
-    heavy_doc,
+    long_doc,
     tmp_path,
 ):
     http = server.client()
     scenes = [("spheres-floor.json", 2), ("mirrors.json", 0), ("brass-sphere.json", 1)]
-    ids = [_submit(http, example(name, 160, 120), p) for name, p in scenes]
+    docs = [example(name, 320, 240) for name, _ in scenes]
+    ids = [_submit(http, doc, p) for doc, (_, p) in zip(docs, scenes, strict=True)]
     _started(browser), _blocked(browser)
     browser.get(server.url + "/")
     for job_id in ids:
@@ -145,8 +153,8 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     first = "return document.querySelector('#jobs tbody tr').dataset.jobId"
     _wait(browser, lambda d: _js(d, first) == ids[0])
     # a running job's progress moves in the table; a cancelled one shows so
-    running = _submit(http, heavy_doc, -1)
-    cancelled = _submit(http, heavy_doc, -2)
+    running = _submit(http, long_doc, -1)
+    cancelled = _submit(http, long_doc, -2)
     try:
         http.delete(f"/v1/jobs/{cancelled}")
         row = f"tr[data-job-id='{running}'][data-status='running']"
@@ -173,7 +181,7 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     browser.get(f"{server.url}/#/jobs/{ids[0]}")
     image = "const i = document.getElementById('job-image'); return !!i && i.naturalWidth"
     _wait(browser, lambda d: _js(d, image))
-    assert _js(browser, image) == 160
+    assert _js(browser, image) == docs[0]["camera"]["width"]
     kernel = browser.find_element("css selector", "#job-stats tr[data-key='kernel'] td").text
     assert kernel == job["stats"]["kernel"]
     formats = [
@@ -181,16 +189,20 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     ]
     assert formats == ["png", "exr", "tiff", "jpg"]
     assert not browser.find_element("css selector", "#retry").is_enabled()  # succeeded
-    _shot(browser, "dashboard-job", tmp_path)
+    browser.set_window_size(1280, 1000)  # the whole page: the stats end with the kernel
+    try:
+        _shot(browser, "dashboard-job", tmp_path)
+    finally:
+        browser.set_window_size(1280, 800)
     _no_errors(browser)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_cancel_on_a_queued_jobs_page_cancels_it(browser, server, heavy_doc):  # noqa: F811
+def test_cancel_on_a_queued_jobs_page_cancels_it(browser, server, long_doc):  # noqa: F811
     http = server.client()
-    running = _submit(http, heavy_doc)
-    queued = _submit(http, heavy_doc)
+    running = _submit(http, long_doc)
+    queued = _submit(http, long_doc)
     try:
         browser.get(f"{server.url}/#/jobs/{queued}")
         _wait(browser, lambda d: d.find_elements("css selector", "#job[data-status='queued']"))
