@@ -38,10 +38,12 @@
     return node;
   }
 
-  function say(text, isError = false) {
+  // An action's outcome stays until the next one; a failed load goes once a load works.
+  function say(text, isError = false, kind = "action") {
     const box = document.getElementById("message");
     box.textContent = text;
     box.className = isError ? "error" : "";
+    box.dataset.kind = kind;
   }
 
   function when(iso) {
@@ -217,9 +219,9 @@
       if (where.page === "workers") await showWorkers();
       else if (where.page === "job") await showJob(where.id);
       else await showJobs();
-      if (!document.getElementById("message").classList.contains("keep")) say("");
+      if (document.getElementById("message").dataset.kind === "load") say("");
     } catch (error) {
-      if (!(error instanceof Unauthorized)) say(`Could not load the page: ${error.message}`, true);
+      if (!(error instanceof Unauthorized)) say(`Could not load the page: ${error.message}`, true, "load");
       if (error instanceof Unauthorized) return; // until a token is typed
     }
     timer = setTimeout(refresh, live ? POLL_LIVE_MS : POLL_MS);
@@ -227,6 +229,7 @@
 
   window.addEventListener("hashchange", () => {
     view.replaceChildren();
+    say("");
     refresh();
   });
 

@@ -199,23 +199,49 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_cancel_on_a_queued_jobs_page_cancels_it(browser, server, long_doc):  # noqa: F811
+def test_priority_cancel_and_retry_on_a_queued_jobs_page(browser, server, long_doc):  # noqa: F811
+    """Cancel is on every server; PATCH priority and retry (api.md Revision 2) are
+    checked to work where the server has them, and to be reported missing where not."""
     http = server.client()
+    paths = http.get("/openapi.json").json()["paths"]
+    has_patch = "patch" in paths["/v1/jobs/{job_id}"]
+    has_retry = "post" in paths.get("/v1/jobs/{job_id}/retry", {})
     running = _submit(http, long_doc)
     queued = _submit(http, long_doc)
+    message = "return document.getElementById('message').textContent"
+    status = "return document.getElementById('job-status')?.textContent"
     try:
         browser.get(f"{server.url}/#/jobs/{queued}")
         _wait(browser, lambda d: d.find_elements("css selector", "#job[data-status='queued']"))
-        browser.find_element("css selector", "#cancel").click()
-        status = "return document.getElementById('job-status')?.textContent"
+        field = browser.find_element("id", "priority-input")
+        field.clear()
+        field.send_keys("7")
+        browser.find_element("id", "set-priority").click()
+        if has_patch:
+            _wait(browser, lambda d: http.get(f"/v1/jobs/{queued}").json()["priority"] == 7)
+        else:
+            _wait(browser, lambda d: "not available on this server (405)" in _js(d, message))
+            assert http.get(f"/v1/jobs/{queued}").json()["priority"] == 0
+
+        browser.find_element("id", "cancel").click()
         _wait(browser, lambda d: _js(d, status) == "cancelled")
         assert http.get(f"/v1/jobs/{queued}").json()["status"] == "cancelled"
-        assert not browser.find_element("css selector", "#cancel").is_enabled()
-        assert browser.find_element("css selector", "#retry").is_enabled()
+        assert not browser.find_element("id", "cancel").is_enabled()
+        assert not browser.find_element("id", "set-priority").is_enabled()
+
+        browser.find_element("id", "retry").click()
+        if has_retry:
+            _wait(browser, lambda d: _js(d, status) == "queued")
+            assert http.get(f"/v1/jobs/{queued}").json()["status"] == "queued"
+        else:
+            _wait(browser, lambda d: "not available on this server (404)" in _js(d, message))
+            assert http.get(f"/v1/jobs/{queued}").json()["status"] == "cancelled"
     finally:
         http.delete(f"/v1/jobs/{running}")
         http.delete(f"/v1/jobs/{queued}")
-    _no_errors(browser)
+    blocked, errors = _blocked(browser)
+    missing = [e for e in errors if "/retry - " in e or f"/v1/jobs/{queued} - " in e]
+    assert not blocked and len(missing) == (not has_patch) + (not has_retry), errors
 
 
 @pytest.mark.slow
