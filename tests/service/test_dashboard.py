@@ -53,7 +53,9 @@ def test_the_page_and_its_files_are_served_from_the_package_with_a_strict_policy
     refs.feed(page.text)
     assert not refs.inline, refs.inline  # the policy would refuse them
     assert sorted(refs.urls) == ["dashboard/app.css", "dashboard/app.js", "dashboard/icon.svg"]
-    for url in refs.urls:
+    scripts = ["core.js", "jobs.js", "job.js", "workers.js"]  # app.js's imports
+    assert all(f'from "./{name}"' in api.get("/dashboard/app.js").text for name in scripts[1:])
+    for url in refs.urls + [f"dashboard/{name}" for name in scripts]:
         got = api.get("/" + url)
         assert got.status_code == 200 and got.content, url
         text = got.text.replace('xmlns="http://www.w3.org/2000/svg"', "")  # a name, not a URL

@@ -1,7 +1,7 @@
 """The dashboard at ``/`` (static files inside the package, no CDN, no build step)
 and ``GET /v1/stats/queue``, the queue panel's numbers from the job store.
 
-The page and its three files need no token: they hold no data. Everything the page
+The page and its files need no token: they hold no data. Everything the page
 shows it fetches from ``/v1`` with the token the user typed (``Authorization``
 header, never a URL). The page's policy allows scripts, styles, images and requests
 from this server only, and ``blob:`` images (thumbnails fetched with the token).
@@ -34,7 +34,9 @@ DASHBOARD_POLICY = (
 )
 # The files served, by URL name: an allow-list, so no request names a file to open.
 FILES = {
-    "app.js": "text/javascript; charset=utf-8",
+    **dict.fromkeys(
+        ("app.js", "core.js", "jobs.js", "job.js", "workers.js"), "text/javascript; charset=utf-8"
+    ),
     "app.css": "text/css; charset=utf-8",
     "icon.svg": "image/svg+xml",
 }
