@@ -15,6 +15,7 @@ import secrets
 import shutil
 import time
 import urllib.parse
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
@@ -80,6 +81,43 @@ def test_queue_stats_count_the_queue_and_the_last_hour_by_outcome(api):
     assert stats["finished"][-1] == {"succeeded": 0, "failed": 0, "cancelled": 1}
     assert sum(sum(m.values()) for m in stats["finished"][:-1]) == 0
     assert stats["as_of"].endswith("Z")
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_queue_stats_put_each_finished_job_in_its_minute(backend, request, tmp_path):
+    """On both job stores: a job finished 59 minutes and a bit ago is in the first
+    bucket, one finished 60 minutes ago is outside the window, and each outcome counts
+    where its job finished."""
+    from jobs.store import JobStore
+    from service.api.routes.dashboard import queue_stats
+    from tests.jobs.conftest import FakeClock
+
+    url = f"sqlite:///{tmp_path}/jobs.db"
+    if backend == "postgresql":
+        url = request.getfixturevalue("pg_schema_url")
+    clock = FakeClock(datetime(2026, 12, 14, 12, 0, 30, tzinfo=UTC))
+    with JobStore(url, clock=clock) as store:
+
+        def submit() -> str:
+            job, _ = store.submit({}, output_format="png", body_sha256="0" * 64, max_attempts=1)
+            return job.id
+
+        def at(minute: int, second: int) -> None:
+            clock.t = datetime(2026, 12, 14, 12 + minute // 60, minute % 60, second, tzinfo=UTC)
+
+        store.cancel(submit())  # at 12:00:30: the window (12:01..13:00) has moved past it
+        at(1, 0)
+        store.cancel(submit())  # the window's first minute
+        at(59, 59)
+        store.cancel(submit())  # its 59th
+        at(60, 30)
+        queued = submit()
+        stats = queue_stats(store)  # at 13:00:30
+    assert stats.depth == 1 and stats.running == 0 and queued
+    assert stats.as_of == "2026-12-14T13:00:30.000Z"
+    cancelled = [m["cancelled"] for m in stats.finished]
+    assert len(cancelled) == 60 and cancelled[0] == 1 and cancelled[58] == 1
+    assert sum(cancelled) == 2 and not any(m["succeeded"] + m["failed"] for m in stats.finished)
 
 
 # --- in a real browser
