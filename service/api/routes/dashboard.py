@@ -92,13 +92,16 @@ class QueueStats(BaseModel):
 
 def queue_stats(store: JobStore, minutes: int = WINDOW_MINUTES) -> QueueStats:
     """Count queued and running jobs, and the jobs finished in each of the last
-    ``minutes`` minutes by outcome. Reads one column of the jobs finished in the
+    ``minutes`` minutes by outcome. Reads two columns of the jobs finished in the
     window, bucketed here: minute truncation differs between SQLite and PostgreSQL."""
     now = store.now()
     start = now.replace(second=0, microsecond=0) - timedelta(minutes=minutes - 1)
     outcomes = (JobStatus.SUCCEEDED.value, JobStatus.FAILED.value, JobStatus.CANCELLED.value)
     buckets = [dict.fromkeys(outcomes, 0) for _ in range(minutes)]
-    stmt = sa.select(jobs_t.c.finished_at, jobs_t.c.status).where(jobs_t.c.finished_at >= start)
+    # (status, finished_at) is ix_jobs_finished: the read is an index range per outcome
+    stmt = sa.select(jobs_t.c.finished_at, jobs_t.c.status).where(
+        jobs_t.c.status.in_(outcomes), jobs_t.c.finished_at >= start
+    )
     for finished_at, status in store.db.all(stmt):
         index = int((finished_at - start).total_seconds() // 60)
         if 0 <= index < minutes and status in outcomes:
