@@ -15,7 +15,7 @@ function thumbnail(job) {
   if (job.status !== "succeeded") return el("span", { class: "no-thumb", text: "—" });
   if (thumbs.has(job.id)) {
     const url = thumbs.get(job.id);
-    if (url === null) return el("span", { class: "no-thumb", text: "expired" });
+    if (url === null) return el("span", { class: "no-thumb", text: "—", title: "no image to show" });
     img.src = url;
     return img;
   }
