@@ -34,6 +34,7 @@ from jobs.models import JobStatus
 from jobs.schema import claims as claims_t
 from jobs.schema import images as images_t
 from jobs.schema import jobs as jobs_t
+from jobs.schema import tasks as tasks_t
 
 __all__ = [
     "JOB_RETENTION_SECONDS",
@@ -74,7 +75,8 @@ def expire_images(db: Database, older_than_seconds: float) -> list[str]:
                     .where(jobs_t.c.id.in_([r.id for r in rows]))
                     .values(expired=True)
                 )
-        return [r.image_key for r in rows if r.image_key]
+            frames = _task_keys(conn, [r.id for r in rows])
+        return [r.image_key for r in rows if r.image_key] + frames
 
     return db.run(expire)
 
@@ -96,13 +98,29 @@ def prune_jobs(db: Database, older_than_seconds: float, *, limit: int = 500) -> 
                 )
             ).all()
             ids = [r.id for r in rows]
+            frames = _task_keys(conn, ids)
             if ids:
+                conn.execute(tasks_t.delete().where(tasks_t.c.job_id.in_(ids)))
                 conn.execute(claims_t.delete().where(claims_t.c.job_id.in_(ids)))
                 conn.execute(images_t.delete().where(images_t.c.job_id.in_(ids)))
                 conn.execute(jobs_t.delete().where(jobs_t.c.id.in_(ids)))
-        return [r.image_key for r in rows if r.image_key]
+        return [r.image_key for r in rows if r.image_key] + frames
 
     return db.run(prune)
+
+
+def _task_keys(conn, job_ids: list[str]) -> list[str]:
+    """The image keys of these jobs' frames and tiles (jobs.tasks) that are not also
+    the job's own key."""
+    if not job_ids:
+        return []
+    stmt = (
+        sa.select(tasks_t.c.image_key)
+        .join(jobs_t, jobs_t.c.id == tasks_t.c.job_id)
+        .where(tasks_t.c.job_id.in_(job_ids), tasks_t.c.image_key.is_not(None))
+        .where(sa.or_(jobs_t.c.image_key.is_(None), jobs_t.c.image_key != tasks_t.c.image_key))
+    )
+    return list(conn.execute(stmt).scalars())
 
 
 def drop_scenes(db: Database, older_than_seconds: float, *, limit: int = 500) -> int:

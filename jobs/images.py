@@ -60,6 +60,8 @@ from sqlalchemy.exc import IntegrityError
 from jobs.db import Database
 from jobs.schema import images as images_t
 from jobs.schema import jobs as jobs_t
+from jobs.schema import tasks as tasks_t
+from jobs.tasks import owned as task_owned
 from kernels.files import atomic_write, fsync_dir
 from kernels.formats import FORMATS, normalize_format
 
@@ -133,6 +135,11 @@ def parse_image_key(key: str) -> tuple[str, int]:
     if m is None:
         raise ValueError(f"not an image key: {key!r}")
     return m.group(1), int(m.group(2))
+
+
+def _task_keys(which) -> sa.Select:
+    """The image keys of the frames and tiles (jobs.tasks) that ``which`` selects."""
+    return sa.select(tasks_t.c.image_key).where(which, tasks_t.c.image_key.is_not(None))
 
 
 def _database(store) -> Database:
@@ -274,6 +281,10 @@ class FileImageStore:
                 jobs_t.c.id.in_(ids), jobs_t.c.expired == sa.false()
             )
             live.update(k for (k,) in db.all(stmt) if k)
+            unexpired = sa.select(jobs_t.c.id).where(
+                jobs_t.c.id.in_(ids), jobs_t.c.expired == sa.false()
+            )
+            live.update(k for (k,) in db.all(_task_keys(tasks_t.c.job_id.in_(unexpired))))
         return [
             k
             for k in keys
@@ -312,13 +323,10 @@ class DatabaseImageStore:
     def _insert(self, key: str, job_id: str, attempt: int, data: bytes, retrying: bool) -> None:
         t = images_t
         with self.db.write() as conn:
+            # The claim's task (a frame or tile, jobs.tasks) must still run under it.
             owned = conn.execute(
                 self.db.backend.share_rows(
-                    sa.select(jobs_t.c.id).where(
-                        jobs_t.c.id == job_id,
-                        jobs_t.c.attempts == attempt,
-                        jobs_t.c.status == "running",
-                    )
+                    sa.select(tasks_t.c.seq).where(task_owned(job_id, attempt))
                 )
             ).first()
             if owned is None:
@@ -403,9 +411,11 @@ class DatabaseImageStore:
             .where(
                 t.c.created_at < cutoff,
                 sa.or_(
-                    jobs.c.image_key.is_(None),
-                    jobs.c.image_key != t.c.image_key,
                     jobs.c.expired == sa.true(),
+                    sa.and_(
+                        sa.or_(jobs.c.image_key.is_(None), jobs.c.image_key != t.c.image_key),
+                        t.c.image_key.not_in(_task_keys(tasks_t.c.job_id == t.c.job_id)),
+                    ),
                 ),
             )
         )

@@ -1,20 +1,23 @@
 """Claims, leases and fencing (the worker side of the queue), and the claims log.
 
-:meth:`Leases.claim` takes the next queued job (highest priority, then oldest) in
-one write transaction, increments its ``attempts`` and gives the worker a lease until
-``lease_expires_at``; :meth:`Leases.heartbeat` extends it. The attempt number is the
-fencing token: every write a worker makes (heartbeat, complete, fail, release) names
-it and only changes the row while the job is still ``running`` *under that attempt*.
-When a lease runs out, the next claim (or :meth:`Leases.reap_expired`) takes the job
-up again, which bumps the attempt, so the old worker's writes are refused from then
-on. Until that happens a late worker still owns its job and may finish it.
+A worker claims a *task* (:mod:`jobs.tasks`: a still job's one render, a frame, a
+tile or a tile assembly). :meth:`Leases.claim` takes the next queued task (of the
+highest-priority, then oldest job) in one write transaction, bumps the job's claim
+counter ``attempts`` and gives the task a lease until its ``lease_expires_at``;
+:meth:`Leases.heartbeat` extends it. The claim's attempt number is the fencing
+token: every write a worker makes (heartbeat, complete, fail, release, defer) names
+``(job_id, attempt)`` and only changes the task while it is still ``running`` under
+that attempt. When a lease runs out, the next claim (or :meth:`Leases.reap_expired`)
+takes the task up again under a new attempt, so the old worker's writes are refused
+from then on. Until that happens a late worker still owns its task and may finish
+it. The job's status, progress, image and stats follow from its tasks
+(:func:`jobs.tasks.settle`, in the same transaction).
 
-``attempts`` counts claims. A claim lost to an expired lease counts against
-``max_attempts``: once ``max_attempts`` such claims have expired the job is failed
-with the reason. :meth:`Leases.release` (a worker shutting down cleanly) hands the
-job back *without* burning an attempt: the claim still counts in ``attempts`` and
-the claims log (so the fencing token stays unique), but ``releases`` is bumped and
-the limit is checked against ``attempts - releases``.
+A task's lost claims count against the job's ``max_attempts``: once ``max_attempts``
+claims of one task have expired the task, and so the job, is failed with the
+reason. :meth:`Leases.release` (a worker shutting down cleanly) hands the task back
+*without* burning an attempt: the claim still counts in ``attempts`` and the claims
+log (so the fencing token stays unique), but the task's ``releases`` is bumped.
 
 Every deadline is computed from the database's clock, read after the transaction
 holds its locks (see :mod:`jobs.db`). A fenced write whose commit was hidden by a
@@ -30,6 +33,7 @@ from datetime import datetime, timedelta
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
+from jobs import tasks
 from jobs.db import Database
 from jobs.models import Claim, ClaimRecord, JobStatus
 from jobs.registry import alive, claim_worker, mark_lost, worker_done
@@ -41,20 +45,7 @@ from jobs.schema import workers as workers_t
 __all__ = ["Leases", "end_claim", "owned"]
 
 _Q, _R = JobStatus.QUEUED.value, JobStatus.RUNNING.value
-
-_REQUEUED = {
-    "status": _Q,
-    "releases": jobs_t.c.releases + 1,
-    "worker_id": None,
-    "started_at": None,
-    "progress": 0.0,
-}
-"""A job's values when its claim is handed back without using an attempt."""
-
-
-def owned(job_id: str, attempt: int):
-    """The WHERE clause every fenced write carries."""
-    return sa.and_(jobs_t.c.id == job_id, jobs_t.c.attempts == attempt, jobs_t.c.status == _R)
+owned = tasks.owned
 
 
 def end_claim(conn: Connection, job_id: str, attempt: int, outcome: str, now) -> None:
@@ -65,15 +56,11 @@ def end_claim(conn: Connection, job_id: str, attempt: int, outcome: str, now) ->
     )
 
 
-def _lock_owned(conn: Connection, job_id: str, attempt: int) -> bool:
-    """Lock the job row if ``attempt`` holds it (waiting for other writers, so that
-    the clock read next is taken after the wait)."""
-    return (
-        conn.execute(
-            sa.select(jobs_t.c.seq).where(owned(job_id, attempt)).with_for_update()
-        ).first()
-        is not None
-    )
+def cancel_siblings(conn: Connection, job_id: str, now, *, skip_locked: bool) -> None:
+    """Cancel the job's unfinished tasks and end the claims of those running."""
+    for attempt in tasks.cancel_tasks(conn, job_id, now, skip_locked=skip_locked):
+        end_claim(conn, job_id, attempt, "cancelled", now)
+        worker_done(conn, job_id, attempt, succeeded=False)
 
 
 class Leases:
@@ -81,8 +68,8 @@ class Leases:
         self.db = db
 
     def claim(self, worker_id: str, lease_seconds: float) -> Claim | None:
-        """Take the next queued job (highest priority, then oldest) with a lease of
-        ``lease_seconds``; None when the queue is empty. Expired leases are reaped
+        """Take the next queued task (see :func:`jobs.tasks.claim_task`) with a lease
+        of ``lease_seconds``; None when there is none. Expired leases are reaped
         first, in the same transaction."""
         return self.db.run(lambda _: self._claim(worker_id, lease_seconds))
 
@@ -90,73 +77,77 @@ class Leases:
         with self.db.write() as conn:
             now = self.db.now(conn)
             self._reap(conn, now)
-            seq = conn.execute(
-                self.db.backend.lock_rows(
-                    sa.select(jobs_t.c.seq)
-                    .where(
-                        jobs_t.c.status == _Q,
-                        sa.or_(jobs_t.c.not_before.is_(None), jobs_t.c.not_before <= now),
-                    )
-                    .order_by(jobs_t.c.priority.desc(), jobs_t.c.seq)
-                    .limit(1)
-                )
-            ).scalar()
-            if seq is None:
+            found = tasks.claim_task(self.db, conn, now)
+            if found is None:
                 return None
-            conn.execute(
-                jobs_t.update()
-                .where(jobs_t.c.seq == seq)
-                .values(
-                    status=_R,
-                    attempts=jobs_t.c.attempts + 1,
-                    worker_id=worker_id,
-                    started_at=now,
-                    heartbeat_at=now,
-                    lease_expires_at=now + timedelta(seconds=lease_seconds),
-                    progress=0.0,
-                )
+            return self._start(conn, found.seq, found.job_id, worker_id, now, lease_seconds)
+
+    def _start(self, conn, seq: int, job_id: str, worker_id: str, now, lease_seconds) -> Claim:
+        """Claim the locked task ``seq``: the task, the job, the claims log, the worker."""
+        attempt = tasks.start(conn, seq, job_id, worker_id, now, lease_seconds)
+        job = job_from_row(conn.execute(sa.select(*JOB_COLUMNS).where(jobs_t.c.id == job_id)).one())
+        conn.execute(
+            claims_t.insert().values(
+                job_id=job_id, attempt=attempt, worker_id=worker_id, claimed_at=now
             )
-            job = job_from_row(
-                conn.execute(sa.select(*JOB_COLUMNS).where(jobs_t.c.seq == seq)).one()
-            )
-            conn.execute(
-                claims_t.insert().values(
-                    job_id=job.id, attempt=job.attempts, worker_id=worker_id, claimed_at=now
-                )
-            )
-            conn.execute(
-                workers_t.update()
-                .where(workers_t.c.id == worker_id)
-                .values(current_job=job.id, **alive(now, lease_seconds))
-            )
-        return Claim(job=job, attempt=job.attempts)
+        )
+        conn.execute(
+            workers_t.update()
+            .where(workers_t.c.id == worker_id)
+            .values(current_job=job_id, **alive(now, lease_seconds))
+        )
+        return Claim(job=job, attempt=attempt, task=tasks.task_of(conn, job_id, attempt))
+
+    def claim_assembly(
+        self, job_id: str, frame: int | None, worker_id: str, lease_seconds: float
+    ) -> Claim | None:
+        """Claim the assembly of ``frame`` if it is queued (the worker that finished
+        its last tile takes it at once; if that worker dies first, any claim does)."""
+
+        def claim(_):
+            with self.db.write() as conn:
+                t = tasks.tasks_t.c
+                same = t.frame.is_(None) if frame is None else t.frame == frame
+                seq = conn.execute(
+                    self.db.backend.lock_rows(
+                        sa.select(t.seq).where(
+                            t.job_id == job_id, same, t.kind == "assemble", t.status == _Q
+                        )
+                    )
+                ).scalar()
+                if seq is None:
+                    return None
+                now = self.db.now(conn)
+                return self._start(conn, seq, job_id, worker_id, now, lease_seconds)
+
+        return self.db.run(claim)
 
     def owns(self, job_id: str, attempt: int) -> bool:
-        """A cheap read: does ``attempt`` still hold ``job_id`` (running, not cancelled,
-        not taken up again)? Not retried."""
+        """A cheap read: does ``attempt`` still hold its task of ``job_id`` (running,
+        the job not cancelled or failed, not taken up again)? Not retried."""
         with self.db.read() as conn:
-            row = conn.execute(sa.select(sa.literal(1)).where(owned(job_id, attempt))).first()
+            row = conn.execute(
+                sa.select(sa.literal(1)).where(
+                    owned(job_id, attempt),
+                    sa.exists().where(jobs_t.c.id == job_id, jobs_t.c.status == _R),
+                )
+            ).first()
         return row is not None
 
     def heartbeat(
         self, job_id: str, attempt: int, *, progress: float, lease_seconds: float
     ) -> bool:
-        """Record progress and extend the lease (the job's and its worker's), counted
-        from when the write lock is held. False when the attempt no longer holds the
-        job (cancelled, or taken up again): the worker must stop. Not retried."""
+        """Record the task's progress (and the job's, aggregated) and extend its lease
+        and its worker's, counted from when the write lock is held. False when the
+        attempt no longer holds the task (cancelled, or taken up again): the worker
+        must stop. Not retried."""
         with self.db.write() as conn:
-            if not _lock_owned(conn, job_id, attempt):
-                return False
-            now = self.db.now(conn)
             conn.execute(
-                jobs_t.update()
-                .where(owned(job_id, attempt))
-                .values(
-                    progress=min(max(float(progress), 0.0), 1.0),
-                    heartbeat_at=now,
-                    lease_expires_at=now + timedelta(seconds=lease_seconds),
-                )
+                sa.select(tasks.tasks_t.c.seq).where(owned(job_id, attempt)).with_for_update()
             )
+            now = self.db.now(conn)
+            if not tasks.heartbeat(conn, job_id, attempt, progress, now, lease_seconds):
+                return False
             conn.execute(
                 workers_t.update()
                 .where(workers_t.c.id == claim_worker(job_id, attempt))
@@ -165,16 +156,26 @@ class Leases:
         return True
 
     def finish(
-        self, job_id: str, attempt: int, outcome: str, *, wait_seconds: float = 0.0, **values
+        self,
+        job_id: str,
+        attempt: int,
+        outcome: str,
+        task_values: dict,
+        *,
+        job_values: dict | None = None,
+        wait_seconds: float = 0.0,
     ) -> bool:
-        """End ``attempt``'s claim with ``outcome`` and set ``values``, fenced; with
-        ``wait_seconds`` the job is not claimable until that long after the write
+        """End ``attempt``'s claim with ``outcome``: its task gets ``task_values`` and
+        the job is settled from its tasks (then ``job_values``), fenced; with
+        ``wait_seconds`` the task is not claimable until that long after the write
         (the database's clock). A retry that finds the claim already ended with
         ``outcome`` (the first try's commit went through) reports success."""
         return self.db.run(
             lambda retrying: (
                 (retrying and self._claim_outcome(job_id, attempt) == outcome)
-                or self._finish_once(job_id, attempt, outcome, values, wait_seconds)
+                or self._finish_once(
+                    job_id, attempt, outcome, task_values, job_values or {}, wait_seconds
+                )
             )
         )
 
@@ -186,49 +187,56 @@ class Leases:
                 )
             ).scalar()
 
-    def _finish_once(
-        self, job_id: str, attempt: int, outcome: str, values: dict, wait_seconds: float
-    ) -> bool:
+    def _finish_once(self, job_id, attempt, outcome, task_values, job_values, wait_seconds) -> bool:
         with self.db.write() as conn:
-            if not _lock_owned(conn, job_id, attempt):
+            locked = conn.execute(
+                sa.select(tasks.tasks_t.c.seq).where(owned(job_id, attempt)).with_for_update()
+            ).first()
+            if locked is None:
                 return False
             now = self.db.now(conn)
-            if outcome in ("succeeded", "failed"):
-                values = {**values, "finished_at": now}
             if wait_seconds > 0:
-                values = {**values, "not_before": now + timedelta(seconds=wait_seconds)}
-            conn.execute(
-                jobs_t.update()
-                .where(owned(job_id, attempt))
-                .values(lease_expires_at=None, **values)
-            )
+                task_values = {**task_values, "not_before": now + timedelta(seconds=wait_seconds)}
+            status = {"succeeded": "succeeded", "failed": "failed"}.get(outcome, _Q)
+            task = tasks.finish(conn, job_id, attempt, status, now, **task_values)
+            if task is None:
+                return False
+            if status == "failed":
+                cancel_siblings(conn, job_id, now, skip_locked=True)
+            tasks.lock_job(conn, job_id)
+            if status == "succeeded" and task.kind == "render" and task.y0 is not None:
+                tasks.ready_assembly(conn, job_id, task.frame)
+            tasks.settle(conn, job_id, now, **job_values)
             end_claim(conn, job_id, attempt, outcome, now)
             worker_done(conn, job_id, attempt, succeeded=outcome == "succeeded")
-            if outcome == "released":
-                self.db.backend.notify_submitted(conn)
+            if outcome == "released" or status == "succeeded":
+                self.db.backend.notify_submitted(conn)  # a task, or an assembly, to take
         return True
 
     def complete(self, job_id: str, attempt: int, *, stats: dict, image_key: str) -> bool:
-        """running -> succeeded, if ``attempt`` still holds the job."""
-        return self.finish(
-            job_id,
-            attempt,
-            "succeeded",
-            status=JobStatus.SUCCEEDED.value,
-            progress=1.0,
-            stats=stats,
-            image_key=image_key,
-            error=None,
-        )
+        """The claim's task -> succeeded with its image, if ``attempt`` still holds it
+        (and the job, once every frame is done)."""
+        values = {"progress": 1.0, "stats": stats, "image_key": image_key, "error": None}
+        return self.finish(job_id, attempt, "succeeded", values)
 
     def fail(self, job_id: str, attempt: int, *, error: str) -> bool:
-        """running -> failed with ``error``, if ``attempt`` still holds the job."""
-        return self.finish(job_id, attempt, "failed", status=JobStatus.FAILED.value, error=error)
+        """The claim's task -> failed with ``error``, and so the job (its other tasks
+        are cancelled), if ``attempt`` still holds the task."""
+        task = self._task(job_id, attempt)
+        if task is not None and task.frame is not None:
+            error = f"frame {task.frame}: {error}"
+        return self.finish(job_id, attempt, "failed", {"error": error})
+
+    def _task(self, job_id: str, attempt: int):
+        with self.db.read() as conn:
+            return tasks.task_of(conn, job_id, attempt)
 
     def release(self, job_id: str, attempt: int) -> bool:
-        """running -> queued (a worker shutting down): another worker takes it up.
-        Does not count against ``max_attempts``."""
-        return self.finish(job_id, attempt, "released", **_REQUEUED)
+        """The claim's task -> queued (a worker shutting down): another worker takes
+        it up. Does not count against ``max_attempts``."""
+        return self.finish(
+            job_id, attempt, "released", tasks.release_values(), job_values=_RELEASED
+        )
 
     def defer(
         self,
@@ -239,12 +247,12 @@ class Leases:
         base_seconds: float = 1.0,
         max_seconds: float = 300.0,
     ) -> float | None:
-        """running -> queued, not claimable for a back-off delay: the worker could not
-        store the image (a storage fault, not the job's). Like :meth:`release` it does
-        not count against ``max_attempts``; ``error`` says why it waits. The delay
-        doubles with each deferral of the job, from ``base_seconds`` up to
-        ``max_seconds``. Returns the delay, or None if ``attempt`` no longer holds
-        the job."""
+        """The claim's task -> queued, not claimable for a back-off delay: the worker
+        could not store the image (a storage fault, not the job's). Like
+        :meth:`release` it does not count against ``max_attempts``; ``error`` says
+        why it waits (on the job). The delay doubles with each deferral of the job,
+        from ``base_seconds`` up to ``max_seconds``. Returns the delay, or None if
+        ``attempt`` no longer holds the task."""
         earlier = self.db.all(
             sa.select(sa.func.count())
             .select_from(claims_t)
@@ -252,14 +260,19 @@ class Leases:
         )[0][0]
         delay = min(float(max_seconds), float(base_seconds) * 2.0 ** min(earlier, 30))
         deferred = self.finish(
-            job_id, attempt, "deferred", wait_seconds=delay, **_REQUEUED, error=error
+            job_id,
+            attempt,
+            "deferred",
+            tasks.release_values(),
+            job_values={**_RELEASED, "error": error},
+            wait_seconds=delay,
         )
         return delay if deferred else None
 
     def reap_expired(self) -> int:
-        """Take up every running job whose lease has run out: back to queued, or
-        failed once ``max_attempts`` claims have expired; mark workers silent past
-        their lease ``lost``. Returns how many jobs."""
+        """Take up every running task whose lease has run out: back to queued, or
+        failed (and its job) once ``max_attempts`` claims of it have expired; mark
+        workers silent past their lease ``lost``. Returns how many tasks."""
 
         def reap(_):
             with self.db.write() as conn:
@@ -268,30 +281,22 @@ class Leases:
         return self.db.run(reap)
 
     def _reap(self, conn: Connection, now: datetime) -> int:
-        rows = conn.execute(
-            self.db.backend.lock_rows(
-                sa.select(
-                    jobs_t.c.id,
-                    jobs_t.c.attempts,
-                    jobs_t.c.releases,
-                    jobs_t.c.max_attempts,
-                    jobs_t.c.worker_id,
-                    jobs_t.c.lease_expires_at,
-                ).where(jobs_t.c.status == _R, jobs_t.c.lease_expires_at < now)
-            )
-        ).all()
-        for r in rows:
-            conn.execute(
-                jobs_t.update()
-                .where(owned(r.id, r.attempts))
-                .values(lease_expires_at=None, **_expired_values(r, now))
-            )
-            end_claim(conn, r.id, r.attempts, "expired", now)
-            worker_done(conn, r.id, r.attempts, succeeded=False)
-        if rows:
+        expired = tasks.expire(conn, now, self.db.backend.lock_rows)
+        failed = set()
+        for job_id, attempt, error in expired:
+            end_claim(conn, job_id, attempt, "expired", now)
+            worker_done(conn, job_id, attempt, succeeded=False)
+            if error is not None:
+                failed.add(job_id)
+        for job_id in sorted(failed):
+            cancel_siblings(conn, job_id, now, skip_locked=True)
+        for job_id in sorted({e[0] for e in expired}):
+            tasks.lock_job(conn, job_id)
+            tasks.settle(conn, job_id, now)
+        if expired:
             self.db.backend.notify_submitted(conn)
         mark_lost(self.db, conn, now)
-        return len(rows)
+        return len(expired)
 
     def claims(self, job_id: str | None = None) -> list[ClaimRecord]:
         """The claims log (every claim ever made), oldest first."""
@@ -301,18 +306,5 @@ class Leases:
         return [record(ClaimRecord, r) for r in self.db.all(stmt)]
 
 
-def _expired_values(r, now: datetime) -> dict:
-    """The job's new values when the lease of its claim ``r`` ran out."""
-    lost = r.attempts - r.releases
-    if lost < r.max_attempts:
-        return {"status": _Q, "worker_id": None, "started_at": None, "progress": 0.0}
-    return {
-        "status": JobStatus.FAILED.value,
-        "finished_at": now,
-        "error": (
-            f"the lease expired {lost} time(s), max_attempts={r.max_attempts}: "
-            f"the worker died, hung or lost its device (last worker "
-            f"{r.worker_id}, attempt {r.attempts}, lease expired at "
-            f"{r.lease_expires_at.isoformat()})"
-        ),
-    }
+_RELEASED = {"releases": jobs_t.c.releases + 1}
+"""A job's bookkeeping when one of its claims is handed back without using an attempt."""

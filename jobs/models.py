@@ -96,10 +96,12 @@ class Job:
 
 @dataclass(frozen=True)
 class Claim:
-    """A worker's hold on a running job; ``attempt`` fences every write it makes."""
+    """A worker's hold on one task of a running job (a frame, a tile or an assembly:
+    :class:`jobs.tasks.Task`); ``attempt`` fences every write it makes."""
 
     job: Job
     attempt: int
+    task: object | None = None
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import uuid
 
 import sqlalchemy as sa
 
+from jobs import tasks
 from jobs.db import Database
 from jobs.leases import end_claim
 from jobs.models import (
@@ -34,6 +35,7 @@ from jobs.models import (
 from jobs.registry import worker_done
 from jobs.rows import JOB_COLUMNS, get_job, job_from_row
 from jobs.schema import jobs as jobs_t
+from jobs.schema import tasks as tasks_t
 
 __all__ = ["JobQueue", "decode_cursor", "encode_cursor"]
 
@@ -88,14 +90,22 @@ class JobQueue:
         body_sha256: str,
         max_attempts: int = 3,
         max_queue: int | None = None,
+        tile_pixel_samples: int | None = None,
+        tile_rows: int = 256,
+        tiled: bool = False,
     ) -> tuple[Job, bool]:
         """Queue a job; ``(job, created)``. With an ``idempotency_key`` already used:
         the same ``body_sha256`` returns that job (``created`` False), another one
         raises :class:`IdempotencyConflict`. With ``max_queue``: :class:`QueueFull`
-        when that many jobs are queued already (checked after the key)."""
+        when that many jobs are queued already (checked after the key). Its tasks are
+        inserted with it (:func:`jobs.tasks.plan`: one per frame, or tiles of
+        ``tile_rows`` rows for a frame above ``tile_pixel_samples`` or when ``tiled``)."""
         if max_attempts < 1:
             raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
         job_id = uuid.uuid4().hex
+        planned = tasks.plan(
+            scene, tile_pixel_samples=tile_pixel_samples, tile_rows=tile_rows, tiled=tiled
+        )
         row = {
             "id": job_id,
             "status": _Q,
@@ -129,6 +139,7 @@ class JobQueue:
                 ):
                     raise QueueFull(depth, max_queue)
                 conn.execute(jobs_t.insert().values({**row, "created_at": self.db.now(conn)}))
+                conn.execute(tasks_t.insert(), [{"job_id": job_id, **t} for t in planned])
                 self.db.backend.notify_submitted(conn)
                 return get_job(conn, job_id), True
 
@@ -171,15 +182,16 @@ class JobQueue:
         return [job_from_row(r) for r in page], next_cursor
 
     def cancel(self, job_id: str) -> Job:
-        """queued or running -> cancelled (a running job's worker stops at its next
-        tile: its heartbeat and ownership checks fail). Finished jobs raise
-        :class:`InvalidTransition`."""
+        """queued or running -> cancelled, with every task not yet done (a running
+        task's worker stops at its next tile: its heartbeat and ownership checks
+        fail). Finished jobs raise :class:`InvalidTransition`."""
         return self.db.run(lambda retrying: self._cancel(job_id, retrying))
 
     def _cancel(self, job_id: str, retrying: bool) -> Job:
         with self.db.write() as conn:
-            # FOR UPDATE (waiting, not skipping): a worker completing the job at the
-            # same moment either commits first (then this is refused) or waits.
+            # FOR UPDATE (waiting, not skipping), tasks first (the lock order): a
+            # worker completing a task at the same moment commits first or waits.
+            tasks.lock_unfinished(conn, job_id)
             row = conn.execute(
                 sa.select(jobs_t.c.status, jobs_t.c.attempts)
                 .where(jobs_t.c.id == job_id)
@@ -199,9 +211,9 @@ class JobQueue:
                 .where(jobs_t.c.id == job_id)
                 .values(status=JobStatus.CANCELLED.value, finished_at=now, lease_expires_at=None)
             )
-            if row.status == _R:
-                end_claim(conn, job_id, row.attempts, "cancelled", now)
-                worker_done(conn, job_id, row.attempts, succeeded=False)
+            for attempt in tasks.cancel_tasks(conn, job_id, now):
+                end_claim(conn, job_id, attempt, "cancelled", now)
+                worker_done(conn, job_id, attempt, succeeded=False)
             return get_job(conn, job_id)
 
     def queue_depth(self) -> int:

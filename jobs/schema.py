@@ -27,6 +27,7 @@ __all__ = [
     "images",
     "jobs",
     "metadata",
+    "tasks",
     "workers",
 ]
 
@@ -183,4 +184,50 @@ asset_chunks = sa.Table(
     ),
     sa.Column("seq", sa.Integer, primary_key=True, autoincrement=False),
     sa.Column("bytes", sa.LargeBinary, nullable=False),
+)
+
+# Frames and tiles: the units a worker claims (jobs.tasks). Every job submitted has at
+# least one task (a still, untiled job exactly one); the job row keeps the aggregate.
+# kind: "render" (a frame, or the rows y0..y1 of one: a tile) or "assemble" (the
+# tiles of ``frame`` into its image; "waiting" until every tile has succeeded).
+# attempt: the job's claim counter when this task was last claimed, the fencing
+# token of every write the claim makes (unique per job, as job_claims.attempt).
+TASK_STATUSES = (*STATUSES, "waiting")
+
+tasks = sa.Table(
+    "tasks",
+    metadata,
+    sa.Column("seq", BigSerial, primary_key=True, autoincrement=True),
+    sa.Column(
+        "job_id",
+        sa.String(32),
+        sa.ForeignKey("jobs.id", ondelete="CASCADE", name="fk_tasks_job_id"),
+        nullable=False,
+    ),
+    sa.Column("n", sa.Integer, nullable=False),  # the task's place in its job, from 0
+    sa.Column("kind", sa.String(16), nullable=False),
+    sa.Column("frame", sa.Integer),  # the frame's number; None for a still scene
+    sa.Column("y0", sa.Integer),  # a tile's rows [y0, y1); None for a whole frame
+    sa.Column("y1", sa.Integer),
+    sa.Column("status", sa.String(16), nullable=False),
+    sa.Column("attempt", sa.Integer, nullable=False, server_default="0"),
+    # claims of this task, and those handed back (not counted against max_attempts)
+    sa.Column("claims", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("releases", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("worker_id", sa.String(255)),
+    sa.Column("progress", sa.Float, nullable=False, server_default="0"),
+    sa.Column("lease_expires_at", UTCDateTime),
+    sa.Column("not_before", UTCDateTime),
+    sa.Column("started_at", UTCDateTime),
+    sa.Column("finished_at", UTCDateTime),
+    sa.Column("image_key", sa.String(128)),
+    sa.Column("stats", sa.JSON),
+    sa.Column("error", sa.Text),
+    sa.CheckConstraint(
+        "status IN (" + ", ".join(f"'{s}'" for s in TASK_STATUSES) + ")", name="ck_tasks_status"
+    ),
+    sa.UniqueConstraint("job_id", "n", name="uq_tasks_job_n"),
+    sa.Index("ix_tasks_queue", "status", "job_id"),
+    sa.Index("ix_tasks_lease", "status", "lease_expires_at"),
+    sa.Index("ix_tasks_job_attempt", "job_id", "attempt"),
 )

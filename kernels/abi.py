@@ -120,7 +120,7 @@ GEOMETRY = _params(
 )
 RENDER = GEOMETRY + _params(
     "materials:real4 lights:real4 n_lights:count camera:real4 width:count height:count "
-    "max_depth:count spp_k:count shadows:count image:image"
+    "max_depth:count spp_k:count shadows:count image:image row0:count"
 )
 PRIMARY_HITS = GEOMETRY + _params("camera:real4 width:count height:count ids:ids inst_ids:ids")
 

@@ -167,8 +167,9 @@ class Renderer:
         result[sel] = dev.instance_ids[inst[sel]] + dev.shape_faces[index[sel]]
         return result
 
-    def _run_tiles(self, kernel, width, height, blocks, tile_rows, spp, progress, cancelled):
-        """Launch ``kernel`` in bands of whole block rows through the global offset.
+    def _run_tiles(self, kernel, width, band, blocks, tile_rows, spp, progress, cancelled):
+        """Launch ``kernel`` over the rows ``band = (y0, y1)`` in bands of whole
+        block rows through the global offset (``y0`` a multiple of the block height).
 
         Each pixel's value depends only on its own coordinates, so the image is
         the same bit for bit whatever the bands are.  ``tile_rows`` fixes the
@@ -180,7 +181,8 @@ class Renderer:
         blocks_x = _pad(-(-width // bw))
         rows = tile_rows or max(1, _FIRST_TILE_SAMPLES // (width * spp))
         rows = max(bh, -(-rows // bh) * bh)
-        row0 = 0
+        start, height = band
+        row0 = start
         while row0 < height:
             n = min(rows, height - row0)
             grid, offset = (blocks_x, -(-n // bh)), (0, row0 // bh)
@@ -194,11 +196,11 @@ class Renderer:
                 self.queue.finish()
             took = time.perf_counter() - t0
             row0 += n
-            done = row0 / height
+            done = (row0 - start) / (height - start)
             if progress is not None:
                 progress(done)
             if cancelled is not None and done < 1 and cancelled():
-                raise RenderCancelled(f"cancelled after {row0} of {height} rows")
+                raise RenderCancelled(f"cancelled after {row0 - start} of {height - start} rows")
             if not tile_rows:
                 want = n * TILE_SECONDS / max(took, 1e-6)
                 rows = max(bh, int(min(want, n * _TILE_GROWTH)) // bh * bh)
@@ -210,11 +212,14 @@ class Renderer:
         progress=None,
         cancelled=None,
         tile_rows: int | None = None,
+        rows: tuple[int, int] | None = None,
         robust: bool = True,
         features: Features | None = None,
         extra_options: tuple[str, ...] = (),
     ) -> RenderResult:
-        """Render ``scene``; see docs/interfaces.md for the contract.
+        """Render ``scene``; see docs/interfaces.md for the contract. ``rows=(y0, y1)``
+        renders only those rows (an image of ``y1 - y0`` rows, bit-identical to the
+        same rows of the whole image; ``y0`` a multiple of 16, the tallest block).
 
         ``robust``, ``features`` and ``extra_options`` select other variants
         for the benchmarks and the accuracy suite; the defaults are the
@@ -225,7 +230,8 @@ class Renderer:
         t_built = time.perf_counter()
 
         cam, settings = scene.camera, scene.render
-        image = np.empty((cam.height, cam.width, 3), dtype=np.float32)
+        y0, y1 = _band(rows, cam.height)
+        image = np.empty((y1 - y0, cam.width, 3), dtype=np.float32)
         try:
             # The kernel writes straight into the numpy array: on a CPU device a
             # USE_HOST_PTR buffer is that memory, so no copy crosses back
@@ -233,12 +239,12 @@ class Renderer:
                             hostbuf=image)  # fmt: skip
             values = {**dev.arrays, "width": cam.width, "height": cam.height, "image": out,
                       "max_depth": settings.max_depth, "spp_k": settings.grid,
-                      "shadows": settings.shadows}  # fmt: skip
+                      "shadows": settings.shadows, "row0": y0}  # fmt: skip
             kernel = cl.Kernel(program, "render")
             # NOTE: the kernel does not own its arguments: keep them alive until it ran
             args = abi.kernel_args(abi.RENDER, values, self._buffer)
             kernel.set_args(*args)
-            self._run_tiles(kernel, cam.width, cam.height, feats.block, tile_rows,
+            self._run_tiles(kernel, cam.width, (y0, y1), feats.block, tile_rows,
                             settings.samples_per_pixel, progress, cancelled)  # fmt: skip
             # Map once so the host view is coherent (a no-op copy on PoCL's CPU device)
             mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0,
@@ -253,6 +259,9 @@ class Renderer:
             raise RenderError(f"OpenCL error: {exc}") from exc
         t_end = time.perf_counter()
         stats = self._stats(scene, feats, dev, built, extra_options, t_start, t_built, t_end)
+        if rows is not None:  # a band: its own camera rays
+            stats["rays"] = cam.width * (y1 - y0) * settings.samples_per_pixel
+            stats["mrays_per_s"] = stats["rays"] / max(t_end - t_start, 1e-9) / 1e6
         return RenderResult(image, stats)
 
     def _stats(self, scene: Scene, feats: Features, dev: DeviceScene, built: bool,
@@ -279,6 +288,17 @@ class Renderer:
             "device": self.device_name,
             "kernel": variant + "".join(f" {opt.removeprefix('-cl-')}" for opt in extra_options),
         }
+
+
+def _band(rows: tuple[int, int] | None, height: int) -> tuple[int, int]:
+    """The rows ``(y0, y1)`` to render; ValueError unless 0 <= y0 < y1 <= height and
+    y0 falls on a block row of every lane width (a multiple of 16)."""
+    if rows is None:
+        return 0, height
+    y0, y1 = (int(v) for v in rows)
+    if not (0 <= y0 < y1 <= height) or y0 % 16:
+        raise ValueError(f"rows={rows!r}: need 0 <= y0 < y1 <= {height}, y0 a multiple of 16")
+    return y0, y1
 
 
 _default: Renderer | None = None

@@ -379,7 +379,8 @@ kernel void render(RENDER_PARAMS) {
     for (int k = 0; k < LANES; ++k) {
         int x = bx * BLOCK_W + k % BLOCK_W, y = by * BLOCK_H + k / BLOCK_W;
         if (x >= width || y >= height) continue;
-        size_t i = 3 * ((size_t)y * width + x);
+        // image holds the rows from row0 on (a tile's band, or the whole image)
+        size_t i = 3 * ((size_t)(y - row0) * width + x);
         image[i] = (float)r[k];
         image[i + 1] = (float)gr[k];
         image[i + 2] = (float)b[k];
