@@ -107,15 +107,14 @@ def plan(
     split = (tiled or big) and height > rows
     out: list[dict] = []
     for frame in frame_numbers(scene) or [None]:
+        whole = {"frame": frame, "y0": None, "y1": None}
         if not split:
-            out.append({"kind": "render", "frame": frame, "status": _Q})
+            out.append({"kind": "render", **whole, "status": _Q})
             continue
         for y0 in range(0, height, rows):
-            out.append(
-                {"kind": "render", "frame": frame, "y0": y0, "y1": min(height, y0 + rows)}
-                | {"status": _Q}
-            )
-        out.append({"kind": "assemble", "frame": frame, "status": _W})
+            band = {"y0": y0, "y1": min(height, y0 + rows)}
+            out.append({"kind": "render", "frame": frame, **band, "status": _Q})
+        out.append({"kind": "assemble", **whole, "status": _W})
     return [{"n": i, **row} for i, row in enumerate(out)]
 
 

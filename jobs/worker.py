@@ -44,6 +44,7 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
+from jobs.assemble import assemble, tile_keys
 from jobs.assets import AssetStore, open_asset_store
 from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
@@ -55,7 +56,7 @@ from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
 from kernels.meshio import MeshFileLimits
 from kernels.meshresolve import resolve_meshes
-from kernels.render import RenderCancelled, Renderer, RenderError
+from kernels.render import RenderCancelled, Renderer, RenderError, RenderResult
 from kernels.scene import SceneError, SceneLimits, parse_scene
 
 __all__ = ["Worker", "run_worker_process", "sweep_images"]
@@ -195,24 +196,26 @@ class Worker:
         return True
 
     def _process(self, claim: Claim, renderer: Renderer) -> None:
-        job, attempt = claim.job, claim.attempt
-        log.info("worker %s: job %s attempt %d", self.worker_id, job.id, attempt)
+        """Render the claim's task (the job's one image, a frame or a tile) and store
+        it; an assembly task stacks the frame's tiles instead."""
+        job, attempt, task = claim.job, claim.attempt, claim.task
+        log.info("worker %s: job %s attempt %d %s", self.worker_id, job.id, attempt, task)
+        if task is not None and task.kind == "assemble":
+            self._assemble(claim)
+            return
         try:
             scene = self._resolve(parse_scene(job.scene, self.limits))
+            if task is not None and task.frame is not None:
+                from kernels.animation import scene_for_frame
+
+                scene = scene_for_frame(scene, task.frame, self.limits)
         except SceneError as exc:
             self._fail(claim, f"invalid scene: {exc}")
             return
         except OSError as exc:  # the asset cannot be read here: this host's fault
             self._storage_fault(claim, f"cannot read the scene's assets: {exc}")
             return
-        keeper = LeaseKeeper(
-            self.store,
-            job.id,
-            attempt,
-            lease_seconds=self.lease_seconds,
-            check_seconds=min(self.heartbeat_seconds, self.lease_seconds / 3),
-            on_write=self._heard,
-        )
+        keeper = self._keeper(claim)
         why: list[str] = []
 
         def progress(fraction: float) -> None:
@@ -229,8 +232,9 @@ class Worker:
 
         with keeper:
             try:
+                band = {} if task is None or task.rows is None else {"rows": task.rows}
                 result = renderer.render(
-                    scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows
+                    scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows, **band
                 )
             except RenderCancelled:
                 if why == ["stop"] and self.store.release(job.id, attempt):
@@ -252,7 +256,46 @@ class Worker:
             if keeper.lost.is_set():  # lost during the last tile: write nothing
                 log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
                 return
-            self._store_result(claim, result)
+            stored = self._store_result(claim, result)
+        if stored and task is not None and task.rows is not None:
+            self._assemble_if_last(claim)
+
+    def _keeper(self, claim: Claim) -> LeaseKeeper:
+        return LeaseKeeper(
+            self.store,
+            claim.job.id,
+            claim.attempt,
+            lease_seconds=self.lease_seconds,
+            check_seconds=min(self.heartbeat_seconds, self.lease_seconds / 3),
+            on_write=self._heard,
+        )
+
+    def _assemble_if_last(self, tile: Claim) -> None:
+        """After a tile: if it was the frame's last, take the frame's assembly."""
+        claim = self.store.leases.claim_assembly(
+            tile.job.id, tile.task.frame, self.worker_id, self.lease_seconds
+        )
+        if claim is not None:
+            self._last_beat = time.monotonic()
+            self._assemble(claim)
+
+    def _assemble(self, claim: Claim) -> None:
+        """Stack the frame's stored tiles (:mod:`jobs.assemble`), store the frame under
+        this claim, then delete the tiles' images."""
+        job, frame = claim.job, claim.task.frame
+        camera = job.scene["camera"]
+        with self._keeper(claim) as keeper:
+            try:
+                image, stats = assemble(
+                    self.store, self.images, job.id, frame, camera["width"], camera["height"]
+                )
+            except (ValueError, FileNotFoundError) as exc:
+                self._fail(claim, f"cannot assemble the tiles: {exc}")
+                return
+            if keeper.lost.is_set() or not self._store_result(claim, RenderResult(image, stats)):
+                return
+        for tile in tile_keys(self.store, job.id, frame):
+            self.images.delete(tile.image_key)
 
     def _resolve(self, scene):
         """The scene with its asset meshes read from the asset store (this host's copy,
@@ -276,10 +319,12 @@ class Worker:
         """A heartbeat refreshed our registry row (called from the lease thread)."""
         self._last_beat = monotonic_time
 
-    def _store_result(self, claim: Claim, result) -> None:
-        """Store the image and complete the job; a storage fault defers it instead."""
+    def _store_result(self, claim: Claim, result) -> bool:
+        """Store the image and complete the task; a storage fault defers it instead.
+        True once completed."""
         job, attempt = claim.job, claim.attempt
         metadata = {
+            **_task_metadata(claim.task),
             "Software": "brass",
             "brass:job_id": job.id,
             "brass:attempt": attempt,
@@ -291,27 +336,29 @@ class Worker:
             key = self.images.put(job.id, attempt, result.image, metadata)
         except NotOwned:
             log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
-            return
+            return False
         except SQLAlchemyError:
             raise  # the database is unreachable (after retries): the lease decides
         except Exception as exc:  # a full or read-only disk defers; an OIIO error fails
             problem = is_storage_error(exc, image_dirs(self.images))
             if problem is not None:
                 self._storage_fault(claim, problem)
-                return
+                return False
             log.exception("worker %s: job %s: cannot store the image", self.worker_id, job.id)
             self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
-            return
+            return False
         if self.store.complete(job.id, attempt, stats=result.stats, image_key=key):
             log.info(
-                "worker %s: job %s succeeded in %.3f s",
+                "worker %s: job %s %s succeeded in %.3f s",
                 self.worker_id,
                 job.id,
+                claim.task,
                 result.stats.get("render_seconds", 0.0),
             )
-        else:
-            self.images.delete(key)  # the job was cancelled or taken up meanwhile
-            log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+            return True
+        self.images.delete(key)  # the job was cancelled or taken up meanwhile
+        log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+        return False
 
     def _fail(self, claim: Claim, error: str) -> None:
         log.warning("worker %s: job %s failed: %s", self.worker_id, claim.job.id, error)
@@ -445,6 +492,16 @@ class Worker:
             sweep_images(self.store, self.images, self.image_ttl_seconds)
         except Exception:  # housekeeping must not stop the worker
             log.exception("worker %s: image sweep failed", self.worker_id)
+
+
+def _task_metadata(task) -> dict:
+    """What the stored image says of its task: the frame, a tile's rows."""
+    out: dict = {}
+    if task is not None and task.frame is not None:
+        out["brass:frame"] = task.frame
+    if task is not None and task.rows is not None:
+        out["brass:rows"] = f"{task.y0}-{task.y1}"
+    return out
 
 
 def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
