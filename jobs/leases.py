@@ -80,6 +80,8 @@ class Leases:
             found = tasks.claim_task(self.db, conn, now)
             if found is None:
                 return None
+            tasks.lock_job(conn, found.job_id)  # then the clock: the lease runs from here
+            now = self.db.now(conn)
             return self._start(conn, found.seq, found.job_id, worker_id, now, lease_seconds)
 
     def _start(self, conn, seq: int, job_id: str, worker_id: str, now, lease_seconds) -> Claim:
@@ -117,6 +119,7 @@ class Leases:
                 ).scalar()
                 if seq is None:
                     return None
+                tasks.lock_job(conn, job_id)
                 now = self.db.now(conn)
                 return self._start(conn, seq, job_id, worker_id, now, lease_seconds)
 
@@ -142,9 +145,12 @@ class Leases:
         attempt no longer holds the task (cancelled, or taken up again): the worker
         must stop. Not retried."""
         with self.db.write() as conn:
-            conn.execute(
+            held = conn.execute(
                 sa.select(tasks.tasks_t.c.seq).where(owned(job_id, attempt)).with_for_update()
-            )
+            ).first()
+            if held is None:
+                return False
+            tasks.lock_job(conn, job_id)  # the lock order: the task, then the job
             now = self.db.now(conn)
             if not tasks.heartbeat(conn, job_id, attempt, progress, now, lease_seconds):
                 return False
@@ -194,6 +200,7 @@ class Leases:
             ).first()
             if locked is None:
                 return False
+            tasks.lock_job(conn, job_id)
             now = self.db.now(conn)
             if wait_seconds > 0:
                 task_values = {**task_values, "not_before": now + timedelta(seconds=wait_seconds)}
@@ -203,7 +210,6 @@ class Leases:
                 return False
             if status == "failed":
                 cancel_siblings(conn, job_id, now, skip_locked=True)
-            tasks.lock_job(conn, job_id)
             if status == "succeeded" and task.kind == "render" and task.y0 is not None:
                 tasks.ready_assembly(conn, job_id, task.frame)
             tasks.settle(conn, job_id, now, **job_values)

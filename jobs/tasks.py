@@ -197,8 +197,9 @@ def start(conn: Connection, seq: int, job_id: str, worker_id: str, now, lease_se
 
 
 def heartbeat(conn, job_id: str, attempt: int, progress: float, now, lease_seconds) -> bool:
-    """Record a running task's progress and extend its lease; False if ``attempt``
-    no longer holds it. Locks the task first, then the job (to re-aggregate)."""
+    """Record a running task's progress and extend its lease, and the job's
+    aggregate progress; False if ``attempt`` no longer holds it. The caller holds
+    the task's lock, then the job's."""
     locked = conn.execute(
         sa.select(tasks_t.c.seq).where(owned(job_id, attempt)).with_for_update()
     ).first()
@@ -210,7 +211,6 @@ def heartbeat(conn, job_id: str, attempt: int, progress: float, now, lease_secon
         .where(tasks_t.c.seq == locked.seq)
         .values(progress=min(max(float(progress), 0.0), 1.0), lease_expires_at=lease)
     )
-    lock_job(conn, job_id)
     conn.execute(
         jobs_t.update()
         .where(jobs_t.c.id == job_id)
