@@ -216,6 +216,18 @@ class JobQueue:
                 worker_done(conn, job_id, attempt, succeeded=False)
             return get_job(conn, job_id)
 
+    def frames(self, job_id: str) -> list[tasks.FrameInfo]:
+        """The job's frames (a still job: one, ``frame`` None), each with its status,
+        from its tasks (:func:`jobs.tasks.frame_list`). :class:`JobNotFound` if none;
+        a job stored before tasks existed and finished lists nothing."""
+
+        def read(_):
+            with self.db.read() as conn:
+                get_job(conn, job_id)
+                return tasks.frame_list(conn, job_id)
+
+        return self.db.run(read)
+
     def queue_depth(self) -> int:
         return self.db.all(_QUEUED)[0][0]
 

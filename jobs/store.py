@@ -113,6 +113,7 @@ class JobStore:
     get = _forward("queue", JobQueue, "get")
     list = _forward("queue", JobQueue, "list")
     cancel = _forward("queue", JobQueue, "cancel")
+    frames = _forward("queue", JobQueue, "frames")
     queue_depth = _forward("queue", JobQueue, "queue_depth")
     counts = _forward("queue", JobQueue, "counts")
     # the worker side

@@ -82,15 +82,12 @@ def _task(row) -> Task:
 
 
 def frame_numbers(scene: dict) -> list[int]:
-    """The frame numbers of a scene document; [] for a still one."""
+    """The frame numbers of a validated scene document (its ``frames``: start, end,
+    step, as scene.md defines them); [] for a still one."""
     frames = scene.get("frames")
     if not frames:
         return []
-    from kernels.animation import frame_numbers as numbers
-
-    from kernels.scene import parse_scene
-
-    return numbers(parse_scene(scene))
+    return list(range(int(frames["start"]), int(frames["end"]) + 1, int(frames.get("step", 1))))
 
 
 def plan(

@@ -208,7 +208,7 @@ class Worker:
             if task is not None and task.frame is not None:
                 from kernels.animation import scene_for_frame
 
-                scene = scene_for_frame(scene, task.frame, self.limits)
+                scene = scene_for_frame(scene, task.frame, limits=self.limits)
         except SceneError as exc:
             self._fail(claim, f"invalid scene: {exc}")
             return

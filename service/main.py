@@ -26,7 +26,7 @@ from jobs.store import JobStore
 from kernels.scene import Scene
 from service import guards
 from service.api.deps import AuthDep
-from service.api.routes import assets, health, jobs, metrics, workers
+from service.api.routes import assets, frames, health, jobs, metrics, workers
 from service.metrics import RenderTotals
 from service.problems import install_handlers
 from service.schemas import ProblemOut, problem_responses
@@ -194,6 +194,7 @@ def create_app(
     guards.install(app, settings)
     v1 = APIRouter(prefix="/v1", dependencies=[AuthDep])
     v1.include_router(jobs.router)
+    v1.include_router(frames.router)
     v1.include_router(workers.router)
     v1.include_router(assets.router)
     app.include_router(v1)

@@ -17,6 +17,8 @@ from jobs.models import Job, JobStatus, WorkerRecord, iso_utc
 
 __all__ = [
     "PROBLEM_REF",
+    "FrameList",
+    "FrameOut",
     "HealthOut",
     "JobList",
     "JobOut",
@@ -106,6 +108,28 @@ class JobOut(BaseModel):
 class JobList(BaseModel):
     jobs: list[JobOut]
     next: str | None = Field(description="pass as ?cursor= for the next page; null on the last")
+
+
+class FrameLinks(BaseModel):
+    image: str | None = Field(description="the frame's image, once it has succeeded")
+
+
+class FrameOut(BaseModel):
+    """One frame of a job (``GET /v1/jobs/{id}/frames``): rendered, retried and
+    stored on its own; a frame in tiles is done once they are assembled."""
+
+    frame: int | None = Field(description="its number, frames.start..frames.end; null: a still")
+    status: JobStatus
+    progress: float = Field(ge=0, le=1)
+    attempts: int = Field(description="claims of its tasks so far")
+    error: str | None
+    stats: JobStats | None
+    links: FrameLinks
+
+
+class FrameList(BaseModel):
+    job: str = Field(description="the job's id")
+    frames: list[FrameOut]
 
 
 class WorkerOut(BaseModel):

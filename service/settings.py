@@ -170,6 +170,32 @@ class Settings(BaseSettings):
         "the stored EXR master is always served)",
     )
 
+    # --- frames and tiles (jobs.tasks; docs/service.md, "Frames")
+    tile_threshold: Annotated[int, Field(ge=1)] | None = Field(
+        1 << 26,
+        description="a frame of more pixels x samples than this is split into tile tasks "
+        "(any worker renders each; the last assembles); none: only when asked (?tiled=true)",
+    )
+    frame_tile_rows: Annotated[int, Field(ge=16)] = Field(
+        1024, description="rows of each tile task (rounded up to a multiple of 16)"
+    )
+    max_archive_bytes: Annotated[int, Field(ge=1)] = Field(
+        1 << 30,
+        description="largest zip/tar of a many-frame job's frames or mp4/webm made on "
+        "demand (413 beyond)",
+    )
+    ffmpeg: str = Field(
+        "ffmpeg",
+        description="the ffmpeg command that encodes ?format=mp4|webm (Debian's ffmpeg; "
+        "501 when it is not installed)",
+    )
+    video_fps: Annotated[int, Field(ge=1, le=240)] = Field(
+        24, description="frames per second of an mp4/webm of a job's frames"
+    )
+    video_timeout_seconds: Annotated[float, Field(gt=0)] = Field(
+        300.0, description="longest an ffmpeg encode may run (then 503)"
+    )
+
     # --- the client commands (brass submit / brass jobs)
     server: str = Field("http://127.0.0.1:8000", description="API base URL the client talks to")
 

@@ -38,7 +38,9 @@ def test_plan_tiles_only_frames_above_the_threshold():
     assert [(t["y0"], t["y1"]) for t in tiled[:-1]] == [(0, 16), (16, 32), (32, 40)]
     assert tiled[-1]["kind"] == "assemble" and tiled[-1]["status"] == "waiting"
     # Asked for, or not: the threshold off (None) still tiles a job that asks.
-    assert len(plan(small, tile_pixel_samples=None, tile_rows=20, tiled=True)) == 2 + 1  # 20 rounds up to 32
+    assert (
+        len(plan(small, tile_pixel_samples=None, tile_rows=20, tiled=True)) == 2 + 1
+    )  # 20 rounds up to 32
     # Bands start on a multiple of 16 rows whatever tile_rows says.
     assert plan(small, tile_pixel_samples=1, tile_rows=5)[1]["y0"] == 16
 

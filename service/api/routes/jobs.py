@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Header, Path, Query, Request
 from fastapi.responses import Response
@@ -24,6 +24,7 @@ from jobs.models import (
 from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
+from service.api.routes.frames import ARCHIVES, VIDEOS, frames_answer
 from service.problems import Problem, body_too_large, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
 
@@ -94,11 +95,13 @@ def _job_out(request: Request, job: Job) -> JobOut:
     return out
 
 
-def request_fingerprint(body: bytes, *, priority: int) -> str:
+def request_fingerprint(body: bytes, *, priority: int, tiled: bool = False) -> str:
     """What an Idempotency-Key is compared on: the body and the query parameters, by
     value (``?priority=05`` is ``?priority=5``). With every parameter at its default it
     is the body's SHA-256 alone, as for jobs stored before parameters counted."""
     params = {"priority": priority} if priority != 0 else {}
+    if tiled:
+        params["tiled"] = True
     digest = hashlib.sha256()
     if params:
         digest.update(json.dumps(params, sort_keys=True).encode() + b"\n")
@@ -113,6 +116,15 @@ def _parse(body: bytes, limits) -> Scene:
         return parse_scene(body, limits)
     except RecursionError:
         raise SceneError([FieldError("", "the JSON nests arrays or objects too deeply")]) from None
+
+
+def _tiling(settings, tiled: bool) -> dict:
+    """Frames: when a frame is split into tile tasks (docs/service.md, "Frames")."""
+    return {
+        "tile_pixel_samples": settings.tile_threshold,
+        "tile_rows": settings.frame_tile_rows,
+        "tiled": tiled,
+    }
 
 
 def _image_format(name: str | None) -> str | None:
@@ -141,11 +153,13 @@ def _get(store, job_id: str) -> Job:
         raise _not_found(job_id) from None
 
 
-def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None):
+def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None,
+           tiled: bool = False):  # fmt: skip
     """Queue the job: ``(job, created)``; a full queue is 429, a reused key 422."""
     try:
         return store.submit(
             scene.model_dump(mode="json"),
+            **_tiling(settings, tiled),
             output_format=scene.output.format,
             priority=priority,
             idempotency_key=key,
@@ -195,6 +209,9 @@ async def submit_job(
     priority: Annotated[
         int, Query(ge=-MAX_PRIORITY, le=MAX_PRIORITY, description="higher runs first")
     ] = 0,
+    tiled: Annotated[
+        bool, Query(description="render each frame as tile tasks, whatever its size")
+    ] = False,
     idempotency_key: Annotated[
         str | None,
         Header(
@@ -215,8 +232,8 @@ async def submit_job(
     # A mesh by asset must name a stored one; its size counts against the limits.
     await run_in_threadpool(check_scene_assets, scene, assets, settings.scene_limits)
     job, created = await run_in_threadpool(
-        _queue, store, settings, scene, request_fingerprint(body, priority=priority),
-        priority, idempotency_key,
+        _queue, store, settings, scene, request_fingerprint(body, priority=priority, tiled=tiled),
+        priority, idempotency_key, tiled,
     )  # fmt: skip
     out = _job_out(request, job)
     response.status_code = 202 if created else 200
@@ -269,10 +286,15 @@ def get_job(request: Request, job_id: JobId, store: StoreDep):
     response_class=Response,
     responses={
         200: {
-            "description": "The image, in the format asked for",
-            "content": {f.content_type: {} for f in FORMATS.values()},
+            "description": "The image, in the format asked for; of a many-frame job, an "
+            "archive of every frame or a video",
+            "content": {
+                **{f.content_type: {} for f in FORMATS.values()},
+                **{media: {} for media in ARCHIVES.values()},
+                **{media: {} for media, _ in VIDEOS.values()},
+            },
         },
-        **problem_responses(401, 404, 409, 410, 422),
+        **problem_responses(401, 404, 409, 410, 413, 422, 501, 503),
     },
 )
 def get_image(
@@ -284,15 +306,21 @@ def get_image(
         str | None,
         Query(
             description="png, exr, tiff or jpg (also tif, jpeg, openexr), converted on "
-            "demand; default: the scene's output.format",
+            "demand; default: the scene's output.format. A many-frame job: each frame's "
+            "format in the archive, or mp4 or webm for a video of the frames",
             examples=["png"],
             max_length=16,
-            json_schema_extra={"pattern": FORMAT_PATTERN},
+            json_schema_extra={"pattern": FORMAT_PATTERN[:-2] + "|mp4|webm)$"},
         ),
     ] = None,
+    archive: Annotated[
+        Literal["zip", "tar"] | None,
+        Query(description="a many-frame job's archive of its frames (default zip)"),
+    ] = None,
 ):
-    """The rendered image (409 until the job has succeeded, 410 once expired)."""
-    asked = _image_format(format)
+    """The rendered image (409 until the job has succeeded, 410 once expired); of a
+    many-frame job, an archive of all its frames (or a video)."""
+    asked = None if format in VIDEOS else _image_format(format)
     job = _get(store, job_id)
     if job.finished and job.status is not JobStatus.SUCCEEDED:
         reason = f": {scrub_paths(job.error)}" if job.error else ""
@@ -315,6 +343,15 @@ def get_image(
         type="image-expired",
         title="Image expired",
     )
+    frames = [f for f in store.frames(job.id) if f.frame is not None]
+    if frames and not job.expired:
+        return frames_answer(job, frames, images, settings, asked or format, archive)
+    if format in VIDEOS or archive is not None:
+        message = "video formats and archive= are for a many-frame job; this one is a still"
+        raise Problem(
+            422, f"query: {message}", type="invalid-request", title="Invalid request parameters",
+            errors=[FieldError("query.format" if format in VIDEOS else "query.archive", message)],
+        )  # fmt: skip
     if job.expired or not job.image_key:
         raise expired
     fmt = asked or job.output_format
