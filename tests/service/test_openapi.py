@@ -115,6 +115,25 @@ def test_job_operations_validate(api, checker):
     checker.check(api.get("/v1/jobs", params={"status": "succeeded"}), 200)
 
 
+def test_frame_operations_validate(make_api):
+    from tests.service.test_frames import rendered_frames
+
+    api = make_api(ffmpeg="brass-no-such-ffmpeg")
+    checker = Checker(api.get("/openapi.json").json())
+    job_id = rendered_frames(api)
+    checker.check(api.get(f"/v1/jobs/{job_id}/frames"), 200)
+    checker.check(api.get(f"/v1/jobs/{'0' * 32}/frames"), 404)
+    checker.check(api.get(f"/v1/jobs/{job_id}/frames/2/image"), 200)
+    checker.check(api.get(f"/v1/jobs/{job_id}/frames/9/image"), 404)
+    checker.check(api.get(f"/v1/jobs/{job_id}/frames/2/image", params={"format": "gif"}), 422)
+    checker.check(api.get(f"/v1/jobs/{job_id}/image"), 200)
+    checker.check(api.get(f"/v1/jobs/{job_id}/image", params={"archive": "tar"}), 200)
+    checker.check(api.get(f"/v1/jobs/{job_id}/image", params={"format": "mp4"}), 501)
+    queued = submit(api).json()["id"]
+    checker.check(api.get(f"/v1/jobs/{queued}/frames"), 200)
+    checker.check(api.get(f"/v1/jobs/{queued}/frames/1/image"), 404)
+
+
 def test_workers_health_metrics_validate(api, checker):
     api.app.state.store.register_worker("h:1:x", lease_seconds=30, host="h", pid=1)
     r = api.get("/v1/workers")
@@ -175,6 +194,8 @@ def test_every_operation_is_exercised(make_api):
         ("get", "/v1/jobs/{job_id}"),
         ("delete", "/v1/jobs/{job_id}"),
         ("get", "/v1/jobs/{job_id}/image"),
+        ("get", "/v1/jobs/{job_id}/frames"),
+        ("get", "/v1/jobs/{job_id}/frames/{frame}/image"),
         ("get", "/v1/workers"),
         ("post", "/v1/assets"),
         ("get", "/v1/assets/{asset_id}"),
