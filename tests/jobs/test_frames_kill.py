@@ -1,0 +1,131 @@
+"""Three ``brass worker`` processes on one PostgreSQL, one SIGKILLed mid-task.
+
+An animated job (a task per frame), and a frame in tiles (a task per band of rows
+and the assembly): the killed worker's task is taken up again once its lease runs
+out, every frame is stored exactly once, by the claim that completed it (no image of
+the killed claim, no stale one), and a tiled frame is bit-identical to the untiled
+render. Real worker processes, real PoCL, a real PostgreSQL (skipped without one).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+
+from jobs.images import open_image_store
+from jobs.models import JobStatus
+from jobs.schema import images as images_t
+from jobs.schema import tasks as tasks_t
+from jobs.store import JobStore
+from kernels.image import read_image
+from tests.jobs.helpers import calibrated_scene, submit, wait_for
+from tests.service.conftest import launch_worker
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
+
+
+def _running(store, job_id):
+    return store.db.all(
+        sa.select(tasks_t.c.worker_id, tasks_t.c.attempt, tasks_t.c.progress).where(
+            tasks_t.c.job_id == job_id, tasks_t.c.status == "running"
+        )
+    )
+
+
+def _tiles(store, job_id):
+    t = tasks_t.c
+    return store.db.all(sa.select(t.seq).where(t.job_id == job_id, t.kind == "render"))
+
+
+def _kill_one_mid_task(store, job_id, workers) -> int:
+    """SIGKILL the worker of a running task once it is partly rendered; its attempt."""
+
+    def mid_task():
+        rows = [r for r in _running(store, job_id) if 0 < r.progress < 1]
+        assert rows or not store.get(job_id).finished, store.get(job_id).error
+        return rows[0] if rows else None
+
+    victim = wait_for(mid_task, timeout=120, interval=0.05, what="a task partly rendered")
+    pid = int(victim.worker_id.split(":")[1])
+    assert pid in {w.proc.pid for w in workers}
+    os.kill(pid, signal.SIGKILL)
+    return victim.attempt
+
+
+def _check_stored_once(store, images, job_id, killed: int) -> list:
+    """Every final task succeeded once, under the claim whose image it points at."""
+    done = store.db.all(sa.select(tasks_t).where(tasks_t.c.job_id == job_id).order_by(tasks_t.c.n))
+    assert {t.status for t in done} == {"succeeded"}
+    finals = [t for t in done if t.kind == "assemble" or t.y0 is None]
+
+    def stored():
+        rows = store.db.all(sa.select(images_t.c.attempt).where(images_t.c.job_id == job_id))
+        return sorted(a for (a,) in rows)
+
+    # tiles' images are deleted once assembled (just after the job succeeded): what is
+    # left is one image per frame
+    want = sorted(t.attempt for t in finals)
+    wait_for(lambda: stored() == want, timeout=30, what=f"only the frames' images {want}")
+    assert killed not in stored()
+    outcomes = {c.attempt: c.outcome for c in store.claims(job_id)}
+    assert outcomes[killed] == "expired"
+    assert all(outcomes[t.attempt] == "succeeded" for t in done)
+    for t in finals:
+        pixels, meta = read_image(images.get_bytes(t.image_key, "exr"), "exr")
+        assert meta["brass:attempt"] == t.attempt and meta["brass:job_id"] == job_id
+        if t.frame is not None:
+            assert meta["brass:frame"] == t.frame
+    return finals
+
+
+@pytest.fixture
+def three_workers(pg_schema_url, tmp_path):
+    store = JobStore(pg_schema_url)
+    workers = [
+        launch_worker(pg_schema_url, tmp_path / f"w{i}", env={"BRASS_TILE_ROWS": "16"})
+        for i in range(3)
+    ]
+    yield store, workers
+    for w in workers:
+        if w.proc.poll() is None:
+            w.proc.send_signal(signal.SIGTERM)
+    for w in workers:
+        w.proc.wait(60)
+    store.close()
+
+
+def test_a_killed_worker_loses_no_frame_and_stores_none_twice(three_workers, tmp_path, renderer):
+    pytest.importorskip("kernels.animation")
+    store, workers = three_workers
+    doc = calibrated_scene(renderer, 1.0, tile_rows=16)  # about 1 s a frame
+    doc["frames"] = {"start": 1, "end": 9, "step": 1}
+    doc["animate"] = [{"path": "objects[0].center", "keys": [[1, [-1, 0, 0]], [9, [1, 0, 0]]]}]
+    job = submit(store, doc, output_format="png", max_attempts=3)
+    killed = _kill_one_mid_task(store, job.id, workers)
+    done = wait_for(lambda: store.get(job.id).finished, timeout=240, what="the job finished")
+    job = store.get(job.id)
+    assert done and job.status is JobStatus.SUCCEEDED, job.error
+    finals = _check_stored_once(store, open_image_store(store, tmp_path / "check"), job.id, killed)
+    assert [t.frame for t in finals] == list(range(1, 10))
+
+
+def test_tile_assembly_survives_a_killed_worker(three_workers, tmp_path, renderer):
+    from kernels.scene import parse_scene
+
+    store, workers = three_workers
+    doc = calibrated_scene(renderer, 3.0, tile_rows=16)  # about 3 s in all
+    height = doc["camera"]["height"]
+    job = submit(store, doc, output_format="exr", tiled=True, tile_rows=height // 6)
+    killed = _kill_one_mid_task(store, job.id, workers)
+    wait_for(lambda: store.get(job.id).finished, timeout=240, what="the job finished")
+    job = store.get(job.id)
+    assert job.status is JobStatus.SUCCEEDED, job.error
+    images = open_image_store(store, tmp_path / "check")
+    (frame,) = _check_stored_once(store, images, job.id, killed)
+    pixels, _ = read_image(images.get_bytes(frame.image_key, "exr"), "exr")
+    assert np.array_equal(pixels, renderer.render(parse_scene(doc)).image)
+    assert job.stats["tiles"] == len(_tiles(store, job.id)) >= 4
