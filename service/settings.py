@@ -27,6 +27,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from jobs.housekeeping import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
 from jobs.images import MAX_CONVERT_PIXELS
+from kernels.geocache import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.scene import SceneLimits
 
 __all__ = ["Settings", "is_loopback", "token_weakness"]
@@ -129,6 +130,19 @@ class Settings(BaseSettings):
         300.0, description="the longest a job waits after storage faults"
     )
 
+    # --- geometry cache (prepared meshes and BVHs kept between jobs; kernels/geocache.py)
+    geometry_cache_bytes: Annotated[int, Field(ge=0)] = Field(
+        DEFAULT_HOST_BYTES,
+        description="bytes of prepared geometry (parsed assets, rows and BVHs) kept in "
+        "DATA_DIR/geometry-cache for the workers of this host, least recently used "
+        "evicted first; 0: no cache",
+    )
+    device_geometry_bytes: Annotated[int, Field(ge=0)] = Field(
+        DEFAULT_DEVICE_BYTES,
+        description="bytes of uploaded shapes each worker keeps in device memory for "
+        "repeat jobs, least recently used evicted first",
+    )
+
     # --- limits
     max_body_bytes: Annotated[int, Field(ge=1)] = Field(
         16 * MiB, description="largest scene document accepted (413 beyond)"
@@ -157,6 +171,17 @@ class Settings(BaseSettings):
     )
     max_materials: Annotated[int, Field(ge=0)] = Field(
         _SCENE_DEFAULTS.max_materials, description="materials a scene defines (422 beyond)"
+    )
+    # --- animation (kernels/animation.py; docs/scene-format.md "Animation")
+    max_frames: Annotated[int, Field(ge=1)] = Field(
+        _SCENE_DEFAULTS.max_frames, description="frames of one scene (422 beyond)"
+    )
+    max_animation_pixel_samples: Annotated[int, Field(ge=1)] = Field(
+        _SCENE_DEFAULTS.max_animation_pixel_samples,
+        description="frames × width × height × samples_per_pixel of one scene (422 beyond)",
+    )
+    max_tracks: Annotated[int, Field(ge=0)] = Field(
+        _SCENE_DEFAULTS.max_tracks, description="animate tracks of one scene (422 beyond)"
     )
     max_queue: Annotated[int, Field(ge=1)] = Field(
         1000, description="queued jobs beyond which a submission is refused (429)"
@@ -253,6 +278,9 @@ class Settings(BaseSettings):
             max_image_side=self.max_image_side,
             max_lights=self.max_lights,
             max_materials=self.max_materials,
+            max_frames=self.max_frames,
+            max_animation_pixel_samples=self.max_animation_pixel_samples,
+            max_tracks=self.max_tracks,
         )
 
     @cached_property
@@ -290,6 +318,10 @@ class Settings(BaseSettings):
             "shutdown_grace": self.shutdown_grace_seconds,
             "storage_backoff_seconds": self.storage_backoff_seconds,
             "max_storage_backoff_seconds": self.max_storage_backoff_seconds,
+            # geometry cache
+            "geometry_dir": self.data_dir / "geometry-cache",
+            "geometry_cache_bytes": self.geometry_cache_bytes,
+            "device_geometry_bytes": self.device_geometry_bytes,
         }
 
     def worker_environment(self) -> dict[str, str]:
