@@ -24,7 +24,7 @@ import sqlalchemy as sa
 from jobs.schema import tasks as tasks_t
 from jobs.tasks import total_stats
 
-__all__ = ["assemble", "tile_keys"]
+__all__ = ["assemble", "assemble_frame", "tile_keys"]
 
 
 def tile_keys(store, job_id: str, frame: int | None) -> list:
@@ -64,3 +64,25 @@ def assemble(store, images, job_id: str, frame: int | None, width: int, height: 
     stats["tiles"] = len(tiles)
     stats["assemble_seconds"] = time.perf_counter() - t0
     return image, stats
+
+
+def assemble_frame(worker, claim) -> None:
+    """A worker's assembly task: stack the frame's stored tiles, store the frame
+    under ``claim`` (its lease kept by a thread meanwhile), then delete the tiles'
+    images. A missing or misfitting tile fails the job, naming it."""
+    from kernels.render import RenderResult
+
+    job, frame = claim.job, claim.task.frame
+    camera = job.scene["camera"]
+    with worker._keeper(claim) as keeper:
+        try:
+            image, stats = assemble(
+                worker.store, worker.images, job.id, frame, camera["width"], camera["height"]
+            )
+        except (ValueError, FileNotFoundError) as exc:
+            worker._fail(claim, f"cannot assemble the tiles: {exc}")
+            return
+        if keeper.lost.is_set() or not worker._store_result(claim, RenderResult(image, stats)):
+            return
+    for tile in tile_keys(worker.store, job.id, frame):
+        worker.images.delete(tile.image_key)

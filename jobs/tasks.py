@@ -75,6 +75,15 @@ class Task:
         """A tile's rows ``(y0, y1)``; None for a whole frame."""
         return None if self.y0 is None else (self.y0, self.y1)
 
+    def metadata(self) -> dict:
+        """What the stored image says of its task: the frame, a tile's rows."""
+        out: dict = {}
+        if self.frame is not None:
+            out["brass:frame"] = self.frame
+        if self.rows is not None:
+            out["brass:rows"] = f"{self.y0}-{self.y1}"
+        return out
+
 
 def _task(row) -> Task:
     m = row._mapping

@@ -44,7 +44,7 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
-from jobs.assemble import assemble, tile_keys
+from jobs.assemble import assemble_frame
 from jobs.assets import AssetStore, open_asset_store
 from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
@@ -54,6 +54,7 @@ from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
+from kernels.animation import scene_for_frame
 from kernels.geocache import (
     DEFAULT_DEVICE_BYTES,
     DEFAULT_HOST_BYTES,
@@ -62,7 +63,7 @@ from kernels.geocache import (
 )
 from kernels.meshio import MeshFileLimits
 from kernels.meshresolve import resolve_meshes
-from kernels.render import RenderCancelled, Renderer, RenderError, RenderResult
+from kernels.render import RenderCancelled, Renderer, RenderError
 from kernels.scene import SceneError, SceneLimits, parse_scene
 
 __all__ = ["Worker", "run_worker_process", "sweep_images"]
@@ -219,11 +220,7 @@ class Worker:
             self._assemble(claim)
             return
         try:
-            scene = self._resolve(parse_scene(job.scene, self.limits))
-            if task is not None and task.frame is not None:
-                from kernels.animation import scene_for_frame
-
-                scene = scene_for_frame(scene, task.frame, limits=self.limits)
+            scene = self._task_scene(job.scene, task)
         except SceneError as exc:
             self._fail(claim, f"invalid scene: {exc}")
             return
@@ -275,6 +272,13 @@ class Worker:
         if stored and task is not None and task.rows is not None:
             self._assemble_if_last(claim)
 
+    def _task_scene(self, document: dict, task):
+        """The scene the task renders: the job's, resolved; of a frame, that frame's."""
+        scene = self._resolve(parse_scene(document, self.limits))
+        if task is not None and task.frame is not None:
+            scene = scene_for_frame(scene, task.frame, limits=self.limits)
+        return scene
+
     def _keeper(self, claim: Claim) -> LeaseKeeper:
         return LeaseKeeper(
             self.store,
@@ -295,22 +299,7 @@ class Worker:
             self._assemble(claim)
 
     def _assemble(self, claim: Claim) -> None:
-        """Stack the frame's stored tiles (:mod:`jobs.assemble`), store the frame under
-        this claim, then delete the tiles' images."""
-        job, frame = claim.job, claim.task.frame
-        camera = job.scene["camera"]
-        with self._keeper(claim) as keeper:
-            try:
-                image, stats = assemble(
-                    self.store, self.images, job.id, frame, camera["width"], camera["height"]
-                )
-            except (ValueError, FileNotFoundError) as exc:
-                self._fail(claim, f"cannot assemble the tiles: {exc}")
-                return
-            if keeper.lost.is_set() or not self._store_result(claim, RenderResult(image, stats)):
-                return
-        for tile in tile_keys(self.store, job.id, frame):
-            self.images.delete(tile.image_key)
+        assemble_frame(self, claim)
 
     def _resolve(self, scene):
         """The scene with its asset meshes read from the asset store (this host's copy,
@@ -340,7 +329,7 @@ class Worker:
         True once completed."""
         job, attempt = claim.job, claim.attempt
         metadata = {
-            **_task_metadata(claim.task),
+            **(claim.task.metadata() if claim.task is not None else {}),
             "Software": "brass",
             "brass:job_id": job.id,
             "brass:attempt": attempt,
@@ -508,16 +497,6 @@ class Worker:
             sweep_images(self.store, self.images, self.image_ttl_seconds)
         except Exception:  # housekeeping must not stop the worker
             log.exception("worker %s: image sweep failed", self.worker_id)
-
-
-def _task_metadata(task) -> dict:
-    """What the stored image says of its task: the frame, a tile's rows."""
-    out: dict = {}
-    if task is not None and task.frame is not None:
-        out["brass:frame"] = task.frame
-    if task is not None and task.rows is not None:
-        out["brass:rows"] = f"{task.y0}-{task.y1}"
-    return out
 
 
 def _geometry_cache(root, max_bytes: int) -> GeometryCache | None:
