@@ -27,6 +27,7 @@ __all__ = [
     "images",
     "jobs",
     "metadata",
+    "program_binaries",
     "tasks",
     "workers",
 ]
@@ -139,6 +140,8 @@ workers = sa.Table(
     sa.Column("state", sa.String(16), nullable=False),
     # why the worker is unhealthy (its storage is not writable); None when healthy.
     sa.Column("problem", sa.Text),
+    # its prewarm (jobs.prewarm): {"state", "variants", "seconds"}; None before it starts.
+    sa.Column("prewarm", sa.JSON),
     sa.CheckConstraint(
         "state IN (" + ", ".join(f"'{s}'" for s in WORKER_STATES) + ")", name="ck_workers_state"
     ),
@@ -230,4 +233,19 @@ tasks = sa.Table(
     sa.Index("ix_tasks_queue", "status", "job_id"),
     sa.Index("ix_tasks_lease", "status", "lease_expires_at"),
     sa.Index("ix_tasks_job_attempt", "job_id", "attempt"),
+)
+
+# Compiled OpenCL programs (jobs.binaries), one row per device, driver, source and
+# options (``key`` hashes them); ``sha256`` is checked before a binary is loaded.
+program_binaries = sa.Table(
+    "program_binaries",
+    metadata,
+    sa.Column("key", sa.String(64), primary_key=True),
+    sa.Column("device", sa.String(255), nullable=False),
+    sa.Column("driver", sa.Text, nullable=False),
+    sa.Column("source_sha256", sa.String(64), nullable=False),
+    sa.Column("options", sa.Text, nullable=False),
+    sa.Column("binary", sa.LargeBinary, nullable=False),
+    sa.Column("sha256", sa.String(64), nullable=False),
+    sa.Column("created", UTCDateTime, nullable=False),
 )

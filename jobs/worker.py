@@ -50,6 +50,7 @@ from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
 from jobs.images import ImageStore, NotOwned
 from jobs.models import Claim
+from jobs.prewarm import start_prewarm
 from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
@@ -89,6 +90,7 @@ class Worker:
     ``sweep_seconds``. ``renderer``: use this one instead of opening ``device``.
     ``idle_poll_seconds``: on a store that notifies (PostgreSQL), how often an idle
     worker looks for work it was not told about (default ``max(2, poll_seconds)``).
+    ``prewarm_variants``, ``max_program_binary_bytes``: :mod:`jobs.prewarm`.
     ``geometry_dir``: this host's prepared-geometry cache (``kernels.geocache``; None:
     none), bounded by ``geometry_cache_bytes``; ``device_geometry_bytes`` bounds the
     shapes the worker's renderer keeps uploaded for repeat jobs.
@@ -114,6 +116,8 @@ class Worker:
         storage_backoff_seconds: float = 1.0,
         max_storage_backoff_seconds: float = 300.0,
         assets: AssetStore | None = None,
+        prewarm_variants: int = 0,
+        max_program_binary_bytes: int = 0,
         geometry_dir: str | os.PathLike | None = None,
         geometry_cache_bytes: int = DEFAULT_HOST_BYTES,
         device_geometry_bytes: int = DEFAULT_DEVICE_BYTES,
@@ -122,6 +126,10 @@ class Worker:
             raise ValueError("lease_seconds must be > 0")
         self.store = store
         self.images = images
+        # Latency (jobs.prewarm): variants readied at start; 0 bytes: no shared binaries.
+        self.prewarm_variants = prewarm_variants
+        self.max_program_binary_bytes = max_program_binary_bytes
+        self.prewarm = None
         self.assets = assets
         self.worker_id = worker_id or _default_worker_id()
         self.device = device
@@ -325,8 +333,9 @@ class Worker:
         self._last_beat = monotonic_time
 
     def _store_result(self, claim: Claim, result) -> bool:
-        """Store the image and complete the task; a storage fault defers it instead.
-        True once completed."""
+        """Store the image (the master and, but for a tile, the job's format, durable)
+        and then complete the task; a storage fault defers it instead.
+        ``store_seconds`` joins the stats. True once completed."""
         job, attempt = claim.job, claim.attempt
         metadata = {
             **(claim.task.metadata() if claim.task is not None else {}),
@@ -337,8 +346,11 @@ class Worker:
             "brass:device": str(result.stats.get("device", "")),
             "brass:kernel": str(result.stats.get("kernel", "")),
         }
+        t0 = time.perf_counter()
         try:
-            key = self.images.put(job.id, attempt, result.image, metadata)
+            tile = claim.task is not None and claim.task.rows is not None
+            formats = () if tile else (job.output_format,)  # a tile is only read as EXR
+            key = self.images.put(job.id, attempt, result.image, metadata, formats=formats)
         except NotOwned:
             log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
             return False
@@ -352,7 +364,8 @@ class Worker:
             log.exception("worker %s: job %s: cannot store the image", self.worker_id, job.id)
             self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
             return False
-        if self.store.complete(job.id, attempt, stats=result.stats, image_key=key):
+        stats = {**result.stats, "store_seconds": time.perf_counter() - t0}
+        if self.store.complete(job.id, attempt, stats=stats, image_key=key):
             log.info(
                 "worker %s: job %s %s succeeded in %.3f s",
                 self.worker_id,
@@ -407,6 +420,7 @@ class Worker:
         restore = self._install_signal_handlers()
         try:
             self.renderer  # noqa: B018 - fail fast without a device
+            self.prewarm = start_prewarm(self, lambda: self._registered)
             log.info("worker %s: ready", self.worker_id)
             errors = 0
             while not self.stopping:
@@ -426,6 +440,8 @@ class Worker:
                     self._wait_for_work()
         finally:
             restore()
+            if self.prewarm is not None:
+                self.prewarm.close()
             if self._registered:
                 try:
                     self.store.worker_stopped(self.worker_id)
