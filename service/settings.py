@@ -208,7 +208,7 @@ class Settings(BaseSettings):
     tile_threshold: Annotated[int, Field(ge=1)] | None = Field(
         1 << 26,
         description="a frame of more pixels x samples than this is split into tile tasks "
-        "(any worker renders each; the last assembles); none: only when asked (?tiled=true)",
+        "(any worker renders each; the last assembles); ?tiled=true tiles any frame",
     )
     frame_tile_rows: Annotated[int, Field(ge=16)] = Field(
         1024, description="rows of each tile task (rounded up to a multiple of 16)"
