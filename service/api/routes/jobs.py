@@ -310,7 +310,7 @@ def get_image(
             "format in the archive, or mp4 or webm for a video of the frames",
             examples=["png"],
             max_length=16,
-            json_schema_extra={"pattern": FORMAT_PATTERN[:-2] + "|mp4|webm)$"},
+            json_schema_extra={"pattern": "^(" + FORMAT_PATTERN[1:-1] + "|mp4|webm)$"},
         ),
     ] = None,
     archive: Annotated[
