@@ -44,6 +44,7 @@ import uuid
 
 from sqlalchemy.exc import SQLAlchemyError
 
+from jobs.assemble import assemble_frame
 from jobs.assets import AssetStore, open_asset_store
 from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
@@ -55,6 +56,7 @@ from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
+from kernels.animation import scene_for_frame
 from kernels.geocache import (
     DEFAULT_DEVICE_BYTES,
     DEFAULT_HOST_BYTES,
@@ -228,24 +230,22 @@ class Worker:
         return True
 
     def _process(self, claim: Claim, renderer: Renderer) -> None:
-        job, attempt = claim.job, claim.attempt
-        log.info("worker %s: job %s attempt %d", self.worker_id, job.id, attempt)
+        """Render the claim's task (the job's one image, a frame or a tile) and store
+        it; an assembly task stacks the frame's tiles instead."""
+        job, attempt, task = claim.job, claim.attempt, claim.task
+        log.info("worker %s: job %s attempt %d %s", self.worker_id, job.id, attempt, task)
+        if task is not None and task.kind == "assemble":
+            self._assemble(claim)
+            return
         try:
-            scene = self._resolve(parse_scene(job.scene, self.limits))
+            scene = self._task_scene(job.scene, task)
         except SceneError as exc:
             self._fail(claim, f"invalid scene: {exc}")
             return
         except OSError as exc:  # the asset cannot be read here: this host's fault
             self._storage_fault(claim, f"cannot read the scene's assets: {exc}")
             return
-        keeper = LeaseKeeper(
-            self.store,
-            job.id,
-            attempt,
-            lease_seconds=self.lease_seconds,
-            check_seconds=min(self.heartbeat_seconds, self.lease_seconds / 3),
-            on_write=self._heard,
-        )
+        keeper = self._keeper(claim)
         why: list[str] = []
 
         def progress(fraction: float) -> None:
@@ -262,8 +262,9 @@ class Worker:
 
         with keeper:
             try:
+                band = {} if task is None or task.rows is None else {"rows": task.rows}
                 result = renderer.render(
-                    scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows
+                    scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows, **band
                 )
             except RenderCancelled:
                 if why == ["stop"] and self.store.release(job.id, attempt):
@@ -285,7 +286,38 @@ class Worker:
             if keeper.lost.is_set():  # lost during the last tile: write nothing
                 log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
                 return
-            self._store_result(claim, result)
+            stored = self._store_result(claim, result)
+        if stored and task is not None and task.rows is not None:
+            self._assemble_if_last(claim)
+
+    def _task_scene(self, document: dict, task):
+        """The scene the task renders: the job's, resolved; of a frame, that frame's."""
+        scene = self._resolve(parse_scene(document, self.limits))
+        if task is not None and task.frame is not None:
+            scene = scene_for_frame(scene, task.frame, limits=self.limits)
+        return scene
+
+    def _keeper(self, claim: Claim) -> LeaseKeeper:
+        return LeaseKeeper(
+            self.store,
+            claim.job.id,
+            claim.attempt,
+            lease_seconds=self.lease_seconds,
+            check_seconds=min(self.heartbeat_seconds, self.lease_seconds / 3),
+            on_write=self._heard,
+        )
+
+    def _assemble_if_last(self, tile: Claim) -> None:
+        """After a tile: if it was the frame's last, take the frame's assembly."""
+        claim = self.store.leases.claim_assembly(
+            tile.job.id, tile.task.frame, self.worker_id, self.lease_seconds
+        )
+        if claim is not None:
+            self._last_beat = time.monotonic()
+            self._assemble(claim)
+
+    def _assemble(self, claim: Claim) -> None:
+        assemble_frame(self, claim)
 
     def _resolve(self, scene):
         """The scene with its asset meshes read from the asset store (this host's copy,
@@ -310,11 +342,13 @@ class Worker:
         """A heartbeat refreshed our registry row (called from the lease thread)."""
         self._last_beat = monotonic_time
 
-    def _store_result(self, claim: Claim, result) -> None:
-        """Store the image (the master and the job's format, durable) and then complete
-        the job; a storage fault defers it instead. ``store_seconds`` joins the stats."""
+    def _store_result(self, claim: Claim, result) -> bool:
+        """Store the image (the master and, but for a tile, the job's format, durable)
+        and then complete the task; a storage fault defers it instead.
+        ``store_seconds`` joins the stats. True once completed."""
         job, attempt = claim.job, claim.attempt
         metadata = {
+            **(claim.task.metadata() if claim.task is not None else {}),
             "Software": "brass",
             "brass:job_id": job.id,
             "brass:attempt": attempt,
@@ -324,33 +358,35 @@ class Worker:
         }
         t0 = time.perf_counter()
         try:
-            key = self.images.put(
-                job.id, attempt, result.image, metadata, formats=(job.output_format,)
-            )
+            tile = claim.task is not None and claim.task.rows is not None
+            formats = () if tile else (job.output_format,)  # a tile is only read as EXR
+            key = self.images.put(job.id, attempt, result.image, metadata, formats=formats)
         except NotOwned:
             log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
-            return
+            return False
         except SQLAlchemyError:
             raise  # the database is unreachable (after retries): the lease decides
         except Exception as exc:  # a full or read-only disk defers; an OIIO error fails
             problem = is_storage_error(exc, image_dirs(self.images))
             if problem is not None:
                 self._storage_fault(claim, problem)
-                return
+                return False
             log.exception("worker %s: job %s: cannot store the image", self.worker_id, job.id)
             self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
-            return
+            return False
         stats = {**result.stats, "store_seconds": time.perf_counter() - t0}
         if self.store.complete(job.id, attempt, stats=stats, image_key=key):
             log.info(
-                "worker %s: job %s succeeded in %.3f s",
+                "worker %s: job %s %s succeeded in %.3f s",
                 self.worker_id,
                 job.id,
+                claim.task,
                 result.stats.get("render_seconds", 0.0),
             )
-        else:
-            self.images.delete(key)  # the job was cancelled or taken up meanwhile
-            log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+            return True
+        self.images.delete(key)  # the job was cancelled or taken up meanwhile
+        log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+        return False
 
     def _fail(self, claim: Claim, error: str) -> None:
         log.warning("worker %s: job %s failed: %s", self.worker_id, claim.job.id, error)

@@ -78,7 +78,7 @@ def test_retry_requeues_a_failed_or_cancelled_job(store, clock, state):
     assert retried.worker_id is retried.stats is retried.image_key is None
     assert retried.progress == 0.0
     assert retried.attempts == job.attempts == 1  # the fencing token goes on counting
-    assert retried.max_attempts == 1 + 3  # a fresh budget on top of the claims so far
+    assert retried.max_attempts == 3  # each task queued again has a fresh budget (claims reset)
     assert (retried.scene, retried.created_at) == (job.scene, job.created_at)
     claim = store.claim("w2", LEASE)
     assert (claim.job.id, claim.attempt) == (job.id, 2)
@@ -124,7 +124,7 @@ def test_retry_gives_a_new_budget_of_lost_claims(store, clock):
         clock.advance(LEASE + 1)
         store.reap_expired()
         assert store.get(job.id).status is expected
-    assert "expired 3 time(s)" in store.get(job.id).error
+    assert "expired 2 time(s), max_attempts=2" in store.get(job.id).error  # since the retry
 
 
 # -- tags ---------------------------------------------------------------------

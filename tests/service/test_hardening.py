@@ -306,6 +306,7 @@ def test_every_declared_query_parameter_is_accepted(api):
     values |= {"state": "active", "priority": "1"}
     values |= {"name": "n", "labels": "a=1", "requires": "fp64", "label": "a=1", "frames": "failed"}
     values |= {"created_after": "2026-01-01T00:00:00Z", "created_before": "2026-01-01T00:00:00Z"}
+    values |= {"tiled": "false", "archive": "zip"}
     for path, method, op in _operations(doc):
         query = {p["name"]: values[p["name"]] for p in op.get("parameters", []) if p["in"] == "query"}  # fmt: skip
         r = api.request(method, path.replace("{job_id}", job), params=query, headers=JSON)
@@ -324,7 +325,7 @@ def test_openapi_asks_for_a_token_only_when_the_server_has_one(make_api):
             assert "securitySchemes" not in doc.get("components", {})
         else:
             v1 = {f"{m} {p}" for p, m, op in ops if p.startswith("/v1/")}
-            assert secured == v1 == with_401 and len(v1) == 12
+            assert secured == v1 == with_401 and len(v1) == 14
             assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
         assert all("422" in op["responses"] for _, _, op in ops)  # unknown parameters
 
