@@ -49,6 +49,9 @@ __all__ = [
 ]
 
 _WRITE = "brass_write"
+WAKE_ALSO = "brass_wake_also"
+"""SQLite: an execution option of a write transaction, the wake-up directories whose
+listeners are woken once it commits (jobs.events wakes the SSE streams so)."""
 
 
 class Backend:
@@ -185,10 +188,13 @@ class SQLiteBackend(Backend):
         with super().write(engine) as conn:
             yield conn
             wake = conn.get_execution_options().get(self._WAKE, False)
+            wake_also = conn.get_execution_options().get(WAKE_ALSO, ())
         # Wake after the commit: a worker woken inside the transaction would find the
         # write lock held and sleep in SQLite's busy handler (milliseconds at a time)
         if wake:
             SocketListener.wake_all(self._wake_dir())
+        for directory in wake_also:  # events: jobs.events.emit
+            SocketListener.wake_all(directory)
 
     def notify_submitted(self, conn: Connection) -> None:
         if self._wake_dir() is not None:

@@ -31,6 +31,7 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection
 
 from jobs.db import Database
+from jobs.events import emit_progress, emit_status
 from jobs.models import Claim, ClaimRecord, JobStatus
 from jobs.registry import alive, claim_worker, mark_lost, worker_done
 from jobs.rows import JOB_COLUMNS, job_from_row, record
@@ -129,6 +130,7 @@ class Leases:
                 .where(workers_t.c.id == worker_id)
                 .values(current_job=job.id, **alive(now, lease_seconds))
             )
+            emit_status(conn, job.id)
         return Claim(job=job, attempt=job.attempts)
 
     def owns(self, job_id: str, attempt: int) -> bool:
@@ -162,6 +164,7 @@ class Leases:
                 .where(workers_t.c.id == claim_worker(job_id, attempt))
                 .values(**alive(now, lease_seconds))
             )
+            emit_progress(conn, job_id, progress)
         return True
 
     def finish(
@@ -206,6 +209,7 @@ class Leases:
             worker_done(conn, job_id, attempt, succeeded=outcome == "succeeded")
             if outcome == "released":
                 self.db.backend.notify_submitted(conn)
+            emit_status(conn, job_id)
         return True
 
     def complete(self, job_id: str, attempt: int, *, stats: dict, image_key: str) -> bool:
@@ -288,6 +292,7 @@ class Leases:
             )
             end_claim(conn, r.id, r.attempts, "expired", now)
             worker_done(conn, r.id, r.attempts, succeeded=False)
+            emit_status(conn, r.id)
         if rows:
             self.db.backend.notify_submitted(conn)
         mark_lost(self.db, conn, now)

@@ -20,6 +20,7 @@ import uuid
 import sqlalchemy as sa
 
 from jobs.db import Database
+from jobs.events import emit_status
 from jobs.leases import end_claim
 from jobs.models import (
     FINISHED,
@@ -88,6 +89,7 @@ class JobQueue:
         body_sha256: str,
         max_attempts: int = 3,
         max_queue: int | None = None,
+        notify_url: str | None = None,
     ) -> tuple[Job, bool]:
         """Queue a job; ``(job, created)``. With an ``idempotency_key`` already used:
         the same ``body_sha256`` returns that job (``created`` False), another one
@@ -109,6 +111,7 @@ class JobQueue:
             "idempotency_key": idempotency_key,
             "body_sha256": body_sha256,
             "expired": False,
+            "notify_url": notify_url,  # checked by the caller (jobs.webhooks.check_url)
         }
 
         def insert(retrying: bool) -> tuple[Job, bool]:
@@ -130,6 +133,7 @@ class JobQueue:
                     raise QueueFull(depth, max_queue)
                 conn.execute(jobs_t.insert().values({**row, "created_at": self.db.now(conn)}))
                 self.db.backend.notify_submitted(conn)
+                emit_status(conn, job_id)
                 return get_job(conn, job_id), True
 
         return self.db.run(insert)
@@ -202,6 +206,7 @@ class JobQueue:
             if row.status == _R:
                 end_claim(conn, job_id, row.attempts, "cancelled", now)
                 worker_done(conn, job_id, row.attempts, succeeded=False)
+            emit_status(conn, job_id)
             return get_job(conn, job_id)
 
     def queue_depth(self) -> int:

@@ -24,9 +24,11 @@ __all__ = [
     "asset_chunks",
     "assets",
     "claims",
+    "events",
     "images",
     "jobs",
     "metadata",
+    "webhook_outbox",
     "workers",
 ]
 
@@ -94,6 +96,8 @@ jobs = sa.Table(
     sa.Column("expired", sa.Boolean, nullable=False, server_default=sa.false()),
     # not claimable before this (a job handed back after a storage fault, backing off).
     sa.Column("not_before", UTCDateTime),
+    # events: where the terminal status is POSTed (jobs.webhooks), checked at submit.
+    sa.Column("notify_url", sa.String(2048)),
     sa.CheckConstraint(_status_check, name="ck_jobs_status"),
     sa.UniqueConstraint("id", name="uq_jobs_id"),
     sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),
@@ -183,4 +187,47 @@ asset_chunks = sa.Table(
     ),
     sa.Column("seq", sa.Integer, primary_key=True, autoincrement=False),
     sa.Column("bytes", sa.LargeBinary, nullable=False),
+)
+
+
+# --- events and webhooks (jobs.events, jobs.outbox): the log of job state changes
+# that the SSE streams read (``id`` is the Last-Event-ID), and the webhook deliveries
+# still owed, written in the transaction of the terminal status change.
+events = sa.Table(
+    "events",
+    metadata,
+    sa.Column("id", BigSerial, primary_key=True, autoincrement=True),
+    sa.Column(
+        "job_id",
+        sa.String(32),
+        sa.ForeignKey("jobs.id", ondelete="CASCADE", name="fk_events_job_id"),
+        nullable=False,
+    ),
+    sa.Column("kind", sa.String(16), nullable=False),
+    sa.Column("data", sa.JSON, nullable=False),
+    sa.Column("created_at", UTCDateTime, nullable=False),
+    sa.Index("ix_events_job_id", "job_id", "id"),
+    sa.Index("ix_events_created_at", "created_at"),
+)
+
+webhook_outbox = sa.Table(
+    "webhook_outbox",
+    metadata,
+    sa.Column("id", sa.String(40), primary_key=True),  # the webhook-id: "msg_" + 32 hex
+    sa.Column(
+        "job_id",
+        sa.String(32),
+        sa.ForeignKey("jobs.id", ondelete="CASCADE", name="fk_webhook_outbox_job_id"),
+        nullable=False,
+    ),
+    sa.Column("url", sa.String(2048), nullable=False),
+    sa.Column("body", sa.Text, nullable=False),  # the exact bytes signed and sent
+    sa.Column("created_at", UTCDateTime, nullable=False),
+    # due for its next attempt (a delivery in flight pushes it past its timeout).
+    sa.Column("next_attempt_at", UTCDateTime, nullable=False),
+    sa.Column("attempts", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("delivered_at", UTCDateTime),
+    sa.Column("gave_up_at", UTCDateTime),
+    sa.Column("last_error", sa.Text),
+    sa.Index("ix_webhook_outbox_due", "delivered_at", "gave_up_at", "next_attempt_at"),
 )

@@ -64,8 +64,9 @@ class PgListener:
 
     RECONNECT_SECONDS = 1.0
 
-    def __init__(self, conninfo: str):
+    def __init__(self, conninfo: str, channel: str = CHANNEL):
         self.conninfo = conninfo
+        self.channel = channel
         self._conn = None
         self._retry_at = 0.0
 
@@ -81,10 +82,10 @@ class PgListener:
                 connect_timeout=5,
                 application_name=application_name() + ":listen",
             )
-            conn.execute(f"LISTEN {CHANNEL}")
+            conn.execute(f"LISTEN {self.channel}")
         except psycopg.Error as exc:
             self._retry_at = time.monotonic() + self.RECONNECT_SECONDS
-            log.warning("LISTEN %s: cannot connect (%s); polling meanwhile", CHANNEL, exc)
+            log.warning("LISTEN %s: cannot connect (%s); polling meanwhile", self.channel, exc)
             return False
         self._conn = conn
         return True
@@ -106,7 +107,7 @@ class PgListener:
                 list(self._conn.notifies(timeout=0.001))
             return notified
         except psycopg.Error as exc:
-            log.warning("LISTEN %s: connection lost (%s)", CHANNEL, exc)
+            log.warning("LISTEN %s: connection lost (%s)", self.channel, exc)
             self.close()
             self._retry_at = time.monotonic() + self.RECONNECT_SECONDS
             return True
