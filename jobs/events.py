@@ -206,6 +206,7 @@ class EventHub:
         self.db = db
         self.poll_seconds = poll_seconds
         self._waiters: set[tuple[asyncio.AbstractEventLoop, asyncio.Event]] = set()
+        self.thread_waiters: list[threading.Event] = []  # set on each wake-up too
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -244,6 +245,8 @@ class EventHub:
         for loop, event in waiters:
             with contextlib.suppress(RuntimeError):  # its loop has closed
                 loop.call_soon_threadsafe(event.set)
+        for event in self.thread_waiters:
+            event.set()
 
     @contextlib.contextmanager
     def subscribe(self):

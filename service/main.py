@@ -26,7 +26,7 @@ from jobs.store import JobStore
 from kernels.scene import Scene
 from service import guards
 from service.api.deps import AuthDep
-from service.api.routes import assets, health, jobs, metrics, workers
+from service.api.routes import assets, events, health, jobs, metrics, workers
 from service.metrics import RenderTotals
 from service.problems import install_handlers
 from service.schemas import ProblemOut, problem_responses
@@ -76,12 +76,15 @@ async def _expiry_loop(app: FastAPI) -> None:
 @contextlib.asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     task = asyncio.create_task(_expiry_loop(app), name="brass-image-expiry")
+    events_task = asyncio.create_task(events.expiry_loop(app), name="brass-event-expiry")
     try:
-        yield
+        with events.start_background(app):  # SSE wake-ups, webhook delivery
+            yield
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        for t in (task, events_task):
+            t.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
 
 
 def _answers(doc: dict, token: bool) -> None:
@@ -196,6 +199,7 @@ def create_app(
     v1.include_router(jobs.router)
     v1.include_router(workers.router)
     v1.include_router(assets.router)
+    v1.include_router(events.router)
     app.include_router(v1)
     app.include_router(health.router)
     app.include_router(metrics.router)

@@ -201,7 +201,61 @@ class Settings(BaseSettings):
         16384, description="request line and headers beyond this size are refused (431)"
     )
 
-    @field_validator("allowed_hosts", mode="before")
+    # --- events and webhooks (service/api/routes/events.py, jobs/webhooks.py;
+    # docs/service.md "Events and webhooks")
+    webhook_secret: SecretStr | None = Field(
+        None,
+        description="the Standard Webhooks signing secret: 'whsec_' and base64 of 24 to 64 "
+        "random bytes; none: ?notify_url= is refused",
+    )
+    webhook_allowed_schemes: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["https"],
+        description="URL schemes a notify_url may have (comma-separated: https, http)",
+    )
+    webhook_allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="notify_url hosts (names, addresses or networks like 10.0.0.0/8) "
+        "allowed although they are, or resolve to, loopback, private or link-local "
+        "addresses (comma-separated); none: only public addresses",
+    )
+    webhook_deadline_seconds: Annotated[float, Field(gt=0)] = Field(
+        86400.0,
+        description="a webhook is retried until acknowledged or this long after the job ended",
+    )
+    webhook_backoff_seconds: Annotated[float, Field(gt=0)] = Field(
+        1.0, description="the wait after a webhook's first failed attempt, doubling with each"
+    )
+    webhook_max_backoff_seconds: Annotated[float, Field(gt=0)] = Field(
+        600.0, description="the longest wait between webhook attempts"
+    )
+    webhook_timeout_seconds: Annotated[float, Field(gt=0, le=60)] = Field(
+        10.0, description="one webhook attempt's limit (connect, send, answer)"
+    )
+    sse_keepalive_seconds: Annotated[float, Field(gt=0)] = Field(
+        15.0, description="an event stream with nothing to send gets a comment this often"
+    )
+    sse_max_streams: Annotated[int, Field(ge=1)] = Field(
+        100, description="event streams open at once per API process (503 beyond)"
+    )
+    sse_max_stream_seconds: Annotated[float, Field(gt=0)] = Field(
+        3600.0, description="an event stream is closed after this long (the client resumes)"
+    )
+    events_retention_seconds: Annotated[float, Field(gt=0)] = Field(
+        7 * 24 * 3600.0, description="events are deleted this long after they were written"
+    )
+
+    @field_validator("webhook_secret")
+    @classmethod
+    def _check_secret(cls, value):
+        if value is not None:
+            from jobs.webhooks import secret_key
+
+            secret_key(value.get_secret_value())  # ValueError naming the fix
+        return value
+
+    @field_validator(
+        "allowed_hosts", "webhook_allowed_schemes", "webhook_allowed_hosts", mode="before"
+    )
     @classmethod
     def _split_hosts(cls, value):
         """``a.example,b.example`` from a person, or a JSON list (worker_environment)."""
@@ -272,7 +326,8 @@ class Settings(BaseSettings):
         The database URL (with its password) travels here, in the environment, which
         only the same user can read, not on the command line, which ``ps`` shows to
         everyone. Workers do not need the API token, so it is left out."""
-        values = self.model_dump(mode="json", exclude={"token", "token_file"})
+        # Nor the webhook secret: the API process signs webhooks, workers do not.
+        values = self.model_dump(mode="json", exclude={"token", "token_file", "webhook_secret"})
         env = {
             # Lists and objects as JSON, which is how pydantic-settings reads them back.
             f"BRASS_{name.upper()}": json.dumps(v) if isinstance(v, (list, dict)) else str(v)

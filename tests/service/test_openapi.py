@@ -176,6 +176,8 @@ def test_every_operation_is_exercised(make_api):
         ("delete", "/v1/jobs/{job_id}"),
         ("get", "/v1/jobs/{job_id}/image"),
         ("get", "/v1/workers"),
+        ("get", "/v1/jobs/{job_id}/events"),  # tests/service/test_events_api.py
+        ("get", "/v1/events"),
         ("post", "/v1/assets"),
         ("get", "/v1/assets/{asset_id}"),
         ("head", "/v1/assets/{asset_id}"),

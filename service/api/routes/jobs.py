@@ -24,6 +24,7 @@ from jobs.models import (
 from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
+from service.api.notify import NotifyUrl, check_notify_url
 from service.problems import Problem, body_too_large, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
 
@@ -94,11 +95,13 @@ def _job_out(request: Request, job: Job) -> JobOut:
     return out
 
 
-def request_fingerprint(body: bytes, *, priority: int) -> str:
+def request_fingerprint(body: bytes, *, priority: int, notify_url: str | None = None) -> str:
     """What an Idempotency-Key is compared on: the body and the query parameters, by
     value (``?priority=05`` is ``?priority=5``). With every parameter at its default it
     is the body's SHA-256 alone, as for jobs stored before parameters counted."""
     params = {"priority": priority} if priority != 0 else {}
+    if notify_url is not None:
+        params["notify_url"] = notify_url
     digest = hashlib.sha256()
     if params:
         digest.update(json.dumps(params, sort_keys=True).encode() + b"\n")
@@ -141,7 +144,9 @@ def _get(store, job_id: str) -> Job:
         raise _not_found(job_id) from None
 
 
-def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None):
+def _queue(
+    store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None, notify_url=None
+):
     """Queue the job: ``(job, created)``; a full queue is 429, a reused key 422."""
     try:
         return store.submit(
@@ -152,6 +157,7 @@ def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: 
             body_sha256=fingerprint,
             max_attempts=settings.max_attempts,
             max_queue=settings.max_queue,
+            notify_url=notify_url,
         )
     except QueueFull as exc:
         # The store checks the Idempotency-Key first: a replay is answered even when full.
@@ -201,6 +207,7 @@ async def submit_job(
             min_length=1, max_length=255, description="the same key and body return the same job"
         ),
     ] = None,
+    notify_url: NotifyUrl = None,
 ):
     """Submit a scene: it is validated, then queued (202, Location: the job)."""
     if not _is_json(request.headers.get("content-type")):
@@ -209,14 +216,17 @@ async def submit_job(
             "send the scene as JSON with 'Content-Type: application/json'",
             type="unsupported-media-type",
         )
+    if notify_url is not None:
+        await run_in_threadpool(check_notify_url, settings, notify_url)
     body = await read_body(request, settings.max_body_bytes)
     # Parsing a large mesh is CPU work: keep it off the event loop.
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
     # A mesh by asset must name a stored one; its size counts against the limits.
     await run_in_threadpool(check_scene_assets, scene, assets, settings.scene_limits)
     job, created = await run_in_threadpool(
-        _queue, store, settings, scene, request_fingerprint(body, priority=priority),
-        priority, idempotency_key,
+        _queue, store, settings, scene,
+        request_fingerprint(body, priority=priority, notify_url=notify_url),
+        priority, idempotency_key, notify_url,
     )  # fmt: skip
     out = _job_out(request, job)
     response.status_code = 202 if created else 200
