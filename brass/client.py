@@ -23,7 +23,9 @@ import email.utils
 import hashlib
 import json
 import os
+import queue
 import re
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -87,27 +89,115 @@ class Job:
         progress: Callable[[Job], None] | None = None,
         interval: float = 0.2,
         max_interval: float = 2.0,
+        follow: bool = True,
     ) -> Job:
-        """Poll until the job has finished (any of succeeded, failed, cancelled).
+        """Wait until the job has finished (any of succeeded, failed, cancelled).
 
-        ``progress(job)`` is called with each state seen, the first and last included.
-        The pause grows from ``interval`` to ``max_interval``. Raises
-        :class:`WaitTimeout` after ``timeout`` seconds (None: no limit); the job goes
-        on on the server. A server that stops answering (a restart) is polled on for
-        up to the client's ``retry_budget`` before :class:`~brass.Unreachable` is raised:
-        its jobs are durable."""
-        t0 = time.monotonic()
+        Follows the job's event stream (``GET /v1/jobs/{id}/events``, Server-Sent
+        Events), reconnecting with ``Last-Event-ID`` after a dropped connection; where
+        the server has no stream (or ``follow`` is False, or the server refuses one
+        more stream) it polls instead, the pause growing from ``interval`` to
+        ``max_interval``. ``progress(job)`` is called with each state seen, the first
+        and last included, and again after ``max_interval`` seconds without news. Raises :class:`WaitTimeout` after ``timeout`` seconds
+        (None: no limit); the job goes on on the server. A server that stops
+        answering (a restart) is waited for up to the client's ``retry_budget``
+        before :class:`~brass.Unreachable` is raised: its jobs are durable."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        if progress is not None:
+            progress(self)
+        if follow and not self.finished and self._follow(deadline, timeout, progress, max_interval):
+            return self
+        return self._poll(deadline, timeout, progress, interval, max_interval)
+
+    def _follow(self, deadline, timeout, progress, tick: float) -> bool:
+        """Follow the stream until the job has finished: True then; False where the
+        server gives no stream (poll instead). A thread reads the stream; this one
+        keeps the deadline and calls ``progress`` again after ``tick`` seconds of
+        silence (a queued job sends nothing)."""
+        items: queue.Queue = queue.Queue()
+        stop = threading.Event()
+        responses: list[httpx.Response] = []
+        reader = threading.Thread(
+            target=self._read_stream, args=(items, stop, responses), daemon=True
+        )
+        reader.start()
+        try:
+            while True:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    raise WaitTimeout(self, timeout)
+                try:
+                    item = items.get(timeout=tick if left is None else min(tick, left))
+                except queue.Empty:
+                    if progress is not None:
+                        progress(self)  # the same state, later
+                    continue
+                if item is None:
+                    return False
+                if isinstance(item, BaseException):
+                    raise item
+                if self._on_event(*item, progress):
+                    return True
+        finally:
+            stop.set()
+            for response in responses:
+                response.close()  # ends the reader's blocking read
+
+    def _read_stream(self, items: queue.Queue, stop: threading.Event, responses: list) -> None:
+        """Put each event's ``(kind, data)`` in ``items``, reconnecting with
+        Last-Event-ID; then None (no stream: poll) or the error that ends the wait."""
+        from httpx_sse import connect_sse
+
+        last_id, lost_since = None, None
+        while not stop.is_set():
+            headers = {"Last-Event-ID": last_id} if last_id is not None else {}
+            try:
+                # Keep-alive comments come every 15 s or so: a longer silence is a dead link.
+                with connect_sse(
+                    self.client._http,
+                    "GET",
+                    self.info.links.self + "/events",
+                    headers=headers,
+                    timeout=httpx.Timeout(30.0, read=60.0),
+                ) as source:
+                    responses.append(source.response)
+                    if source.response.status_code != 200:
+                        items.put(_refusal(source.response))
+                        return
+                    lost_since = None
+                    for sse in source.iter_sse():
+                        last_id = sse.id or last_id
+                        items.put((sse.event, sse.data))
+            except (httpx.HTTPError, httpx.StreamError) as exc:
+                if stop.is_set():
+                    return  # the waiter closed the stream
+                lost_since = lost_since or time.monotonic()
+                if time.monotonic() - lost_since > self.client.retry_budget:
+                    items.put(Unreachable(f"lost the event stream of job {self.id}: {exc}"))
+                    return
+                time.sleep(0.5)
+
+    def _on_event(self, kind: str, data: str, progress) -> bool:
+        """Apply one event; True once the job has finished (then fetched whole)."""
+        if kind == "progress":
+            value = json.loads(data).get("progress")
+            if isinstance(value, int | float):
+                self.info = self.info.model_copy(update={"progress": float(value)})
+        elif kind == "status":
+            self.refresh()  # status changes are few: fetch the whole job (stats, error)
+        else:
+            return False
+        if progress is not None:
+            progress(self)
+        return self.finished
+
+    def _poll(self, deadline, timeout, progress, interval, max_interval) -> Job:
         lost_since = None
-        while True:
-            if progress is not None and lost_since is None:
-                progress(self)
-            if self.finished:
-                return self
-            waited = time.monotonic() - t0
-            if timeout is not None and waited >= timeout:
+        while not self.finished:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
                 raise WaitTimeout(self, timeout)
-            pause = interval if timeout is None else min(interval, timeout - waited)
-            time.sleep(max(0.0, pause))
+            time.sleep(max(0.0, interval if left is None else min(interval, left)))
             interval = min(interval * 1.25, max_interval)
             try:
                 self.refresh()
@@ -116,6 +206,10 @@ class Job:
                 lost_since = lost_since or time.monotonic()
                 if time.monotonic() - lost_since > self.client.retry_budget:
                     raise
+                continue
+            if progress is not None:
+                progress(self)
+        return self
 
     def image(self, format: str | None = None) -> bytes:
         """The image's bytes in ``format`` (png, exr, tiff, jpg; None: the scene's
@@ -370,6 +464,17 @@ def _inside(root: Path, name: str) -> Path:
     if not path.is_relative_to(root):
         raise ValueError(f"the mesh file {name!r} leads outside the scene's folder {root}")
     return path
+
+
+def _refusal(response: httpx.Response) -> BaseException | None:
+    """What a refused event stream means: an unknown job's error, else None (poll)."""
+    response.read()
+    if response.status_code == 404 and "job-not-found" in response.text:
+        try:
+            _checked(response)
+        except Exception as exc:  # the typed error, raised by the waiting thread
+            return exc
+    return None
 
 
 def _checked(response: httpx.Response) -> httpx.Response:

@@ -256,7 +256,11 @@ def _add_client_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_wait_options(p: argparse.ArgumentParser, what: str) -> None:
-    p.add_argument("--wait", action="store_true", help=f"wait for {what}, showing its progress")
+    p.add_argument(
+        "--wait",
+        action="store_true",
+        help=f"wait for {what}, showing its progress (follows its event stream, else polls)",
+    )
     p.add_argument(
         "-o", "--output", help="save the image here (format from the extension; implies --wait)"
     )

@@ -127,3 +127,37 @@ def test_streams_wake_at_once_and_are_bounded(start_server, database, tmp_path):
                 break
         assert time.monotonic() < deadline, "the closed stream still counts"
         time.sleep(0.1)
+
+
+@pytest.mark.slow
+def test_job_wait_follows_the_stream_and_times_out(start_server, heavy_doc, tmp_path, monkeypatch):
+    import brass
+    from brass.client import Job
+
+    server = start_server(tmp_path / "data", env={"BRASS_SSE_MAX_STREAMS": "1"})
+    with brass.Client(server.url) as client:
+        job = client.submit(heavy_doc)
+        seen = []
+        polls = []
+        real_poll = Job._poll
+        monkeypatch.setattr(Job, "_poll", lambda *a: polls.append(1) or real_poll(*a))
+        job.wait(timeout=120, progress=lambda j: seen.append((j.status, j.progress)))
+        assert job.status == "succeeded" and job.stats["rays"] > 0
+        assert polls == [], "it polled instead of following the stream"
+        fractions = [p for s, p in seen if s == "running"]
+        assert len(fractions) >= 3 and fractions == sorted(fractions)
+        assert seen[-1] == ("succeeded", 1.0)
+
+        # No stream to be had (the one allowed is taken): it polls, and finishes.
+        with connect_sse(server.client(), "GET", "/v1/events"):
+            quick = client.submit(example("brass-sphere.json", 16, 12))
+            quick.wait(timeout=60)
+            assert quick.status == "succeeded" and polls
+
+        # A timeout while the job runs: WaitTimeout soon after, the job goes on.
+        slow = client.submit(heavy_doc)
+        t0 = time.monotonic()
+        with pytest.raises(brass.WaitTimeout):
+            slow.wait(timeout=0.5)
+        assert time.monotonic() - t0 < 3.0
+        assert slow.refresh().status in ("queued", "running")
