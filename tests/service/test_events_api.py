@@ -27,7 +27,7 @@ def test_stream_errors_are_problems(make_api):
                    headers=JSON).json()  # fmt: skip
     checker.check(api.get(f"/v1/jobs/{'0' * 32}/events"), 404)
     checker.check(api.get(f"/v1/jobs/{'0' * 32}/events", headers={"Last-Event-ID": "3"}), 404)
-    for bad in ("x", "-1", "9" * 19, "1.5"):
+    for bad in ("x", "-1", "9" * 20, "1.5"):
         r = api.get(f"/v1/jobs/{job['id']}/events", headers={"Last-Event-ID": bad})
         checker.check(r, 422)
         assert "Last-Event-ID" in r.json()["detail"]

@@ -38,6 +38,8 @@ FUZZ_ENV = {
     "BRASS_MAX_PRIMITIVES": "200",
     "BRASS_MAX_BODY_BYTES": str(256 * 1024),
     "BRASS_MAX_QUEUE": "100000",
+    # An event stream ends only when its lifetime does: short, so each case is answered.
+    "BRASS_SSE_MAX_STREAM_SECONDS": "0.2",
 }
 # A schema-valid scene may still be refused with a 422 that names the field, for a rule
 # no JSON Schema states (SCHEMA_SILENT_RULES: look_at differs from position, a triangle

@@ -303,8 +303,10 @@ def test_every_declared_query_parameter_is_accepted(api):
     job = submit(api).json()["id"]
     doc = api.get("/openapi.json").json()
     values = {"status": "queued", "limit": "5", "cursor": "x", "format": "png"}
-    values |= {"state": "active", "priority": "1"}
+    values |= {"state": "active", "priority": "1", "notify_url": "https://93.184.215.14/x"}
     for path, method, op in _operations(doc):
+        if "text/event-stream" in op["responses"].get("200", {}).get("content", {}):
+            continue  # an endless stream (no query parameters): tests/service/test_events_api.py
         query = {p["name"]: values[p["name"]] for p in op.get("parameters", []) if p["in"] == "query"}  # fmt: skip
         r = api.request(method, path.replace("{job_id}", job), params=query, headers=JSON)
         assert "unknown query parameter" not in r.text, (method, path, r.text)
@@ -322,7 +324,7 @@ def test_openapi_asks_for_a_token_only_when_the_server_has_one(make_api):
             assert "securitySchemes" not in doc.get("components", {})
         else:
             v1 = {f"{m} {p}" for p, m, op in ops if p.startswith("/v1/")}
-            assert secured == v1 == with_401 and len(v1) == 9
+            assert secured == v1 == with_401 and len(v1) == 11
             assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
         assert all("422" in op["responses"] for _, _, op in ops)  # unknown parameters
 

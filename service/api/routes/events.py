@@ -59,6 +59,7 @@ LastEventId = Annotated[
     Header(
         alias="Last-Event-ID",
         max_length=19,
+        pattern=r"^[0-9]{1,19}$",
         description="resume after this event id (the last `id:` received)",
     ),
 ]
@@ -67,14 +68,15 @@ LastEventId = Annotated[
 def _after(last_event_id: str | None) -> int | None:
     if last_event_id is None:
         return None
-    if not _ID.fullmatch(last_event_id.strip()) or int(last_event_id) >= 2**63:
+    if not _ID.fullmatch(last_event_id.strip()):
         raise Problem(
             422,
             "Last-Event-ID: not an event id; send the last `id:` this server's stream gave",
             type="invalid-request",
             title="Invalid request parameters",
         )
-    return int(last_event_id)
+    # Beyond any BIGINT id: nothing yet, as for the newest id.
+    return min(int(last_event_id), 2**63 - 1)
 
 
 def _status_of(job: Job) -> dict:
