@@ -96,7 +96,9 @@ def _fuzz_operation(operation, mode, base_url, headers, checks, counts, failures
             if mode is GenerationMode.POSITIVE and operation.label == "POST /v1/jobs":
                 counts[f"valid submission answered {response.status_code}"] += 1
                 for error in response.json().get("errors", []) if response.status_code == 422 else []:  # fmt: skip
-                    if not SCHEMA_SILENT_RULES.search(error["message"]):
+                    # notify_url's allow-lists are the server's policy, not the schema's.
+                    silent = error["path"] == "query.notify_url"
+                    if not (silent or SCHEMA_SILENT_RULES.search(error["message"])):
                         where = re.sub(r"\[\d+\]", "[i]", error["path"])
                         if where.startswith("materials."):  # names are free text, dots too
                             where = "materials.*"

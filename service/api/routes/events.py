@@ -47,15 +47,27 @@ _ID = re.compile(r"[0-9]{1,19}")
 READ_BATCH = 500
 RETRY_MS = 1000  # the browser's EventSource waits this long before reconnecting
 
+# One event of the stream, as SSE clients (and schemathesis) parse it.
+_EVENT = {
+    "type": "object",
+    "properties": {
+        "id": {"type": "string", "pattern": "^[0-9]+$"},
+        "event": {"type": "string", "enum": list(events.KINDS)},
+        "data": {"type": "string", "description": "JSON: the job's id, status, progress..."},
+        "retry": {"type": "integer"},
+    },
+    "required": ["id", "event", "data"],
+}
 _STREAM = {
     200: {
         "description": "A Server-Sent Events stream (event: status, progress or frame; "
         "id: the event's, for Last-Event-ID; data: JSON)",
-        "content": {"text/event-stream": {"schema": {"type": "string"}}},
+        "content": {"text/event-stream": {"schema": _EVENT}},
     }
 }
+# Typed str (not str | None) so that the document does not offer a null header.
 LastEventId = Annotated[
-    str | None,
+    str,
     Header(
         alias="Last-Event-ID",
         max_length=19,
