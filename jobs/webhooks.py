@@ -46,7 +46,9 @@ __all__ = ["Deliverer", "check_url", "permitted_addresses", "secret_key", "sign"
 
 log = logging.getLogger("brass.webhooks")
 
-MAX_URL_LENGTH = 2048
+# Percent-encoded (up to 12 characters a code point), it still fits the request line
+# within max_header_bytes (16384 by default).
+MAX_URL_LENGTH = 1024
 _PREFIX = "whsec_"
 Resolver = Callable[[str, int], list[str]]
 

@@ -81,7 +81,7 @@ DNS = fake_dns(
         ("https://both.example/x", "127.0.0.1, not a public address"),
         ("https://mapped.example/x", "not a public address"),
         ("https://hooks.example:99999/x", "port"),
-        ("https://hooks.example/" + "x" * 2100, "longer than 2048"),
+        ("https://hooks.example/" + "x" * 1100, "longer than 1024"),
     ],
 )
 def test_notify_urls_outside_the_allow_lists_are_refused(url, problem):
