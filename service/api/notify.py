@@ -29,7 +29,7 @@ def check_notify_url(settings: Settings, url: str) -> None:
     """422 naming ``query.notify_url`` and the fix, unless a webhook may go to ``url``
     (resolves its host: call it off the event loop)."""
     if settings.webhook_secret is None:
-        problem = "this server sends no webhooks: its webhook_secret setting is not set"
+        problem = "notify_url: this server sends no webhooks: its webhook_secret setting is not set"
     else:
         try:
             check_url(
@@ -39,10 +39,10 @@ def check_notify_url(settings: Settings, url: str) -> None:
             )
             return
         except ValueError as exc:
-            problem = str(exc).removeprefix("notify_url: ")
+            problem = str(exc)  # "notify_url: ..."
     raise Problem(
         422,
-        f"notify_url: {problem}",
+        problem,
         type="invalid-request",
         title="Invalid request parameters",
         errors=[FieldError("query.notify_url", problem)],

@@ -22,6 +22,7 @@ SCHEMA_SILENT_RULES = re.compile(
     r"must differ from camera\.position|must not be parallel|triangle is degenerate"
     r"|must be invertible|beyond the float64 range|give one per vertex"
     r"|must be non-zero|is out of range|unknown material|exceeds? the limit"
+    r"|^notify_url: "  # the server's webhook allow-lists (service/api/notify.py)
 )
 
 

@@ -47,11 +47,13 @@ FUZZ_ENV = {
 # above, ...). positive_data_acceptance lets a 422 through on POST /v1/jobs only, and the
 # test then checks each of its errors is one of those rules (anything else is the schema
 # and the parser disagreeing); the 422 is still checked as the documented problem+json.
+# The filter below matches every POST and every operation on /v1/jobs (404: a retry of
+# an unknown job).
 CONFIG = """
 [[operations]]
 include-method = "POST"
 include-path = "/v1/jobs"
-checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "409", "413", "422", "429"]
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "404", "409", "413", "422", "429"]
 """
 METHODS = {"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"}
 
@@ -96,9 +98,7 @@ def _fuzz_operation(operation, mode, base_url, headers, checks, counts, failures
             if mode is GenerationMode.POSITIVE and operation.label == "POST /v1/jobs":
                 counts[f"valid submission answered {response.status_code}"] += 1
                 for error in response.json().get("errors", []) if response.status_code == 422 else []:  # fmt: skip
-                    # notify_url's allow-lists are the server's policy, not the schema's.
-                    silent = error["path"] == "query.notify_url"
-                    if not (silent or SCHEMA_SILENT_RULES.search(error["message"])):
+                    if not SCHEMA_SILENT_RULES.search(error["message"]):
                         where = re.sub(r"\[\d+\]", "[i]", error["path"])
                         if where.startswith("materials."):  # names are free text, dots too
                             where = "materials.*"
