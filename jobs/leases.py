@@ -35,6 +35,7 @@ from sqlalchemy.engine import Connection
 
 from jobs import tasks
 from jobs.db import Database
+from jobs.events import emit_progress, emit_status
 from jobs.models import Claim, ClaimRecord, JobStatus
 from jobs.registry import alive, claim_worker, mark_lost, worker_done
 from jobs.rows import JOB_COLUMNS, job_from_row, record
@@ -101,6 +102,7 @@ class Leases:
             .where(workers_t.c.id == worker_id)
             .values(current_job=job_id, **alive(now, lease_seconds))
         )
+        emit_status(conn, job_id)
         return Claim(job=job, attempt=attempt, task=tasks.task_of(conn, job_id, attempt))
 
     def claim_assembly(
@@ -162,6 +164,7 @@ class Leases:
                 .where(workers_t.c.id == claim_worker(job_id, attempt))
                 .values(**alive(now, lease_seconds))
             )
+            emit_progress(conn, job_id, progress)
         return True
 
     def finish(
@@ -220,6 +223,7 @@ class Leases:
             worker_done(conn, job_id, attempt, succeeded=outcome == "succeeded")
             if outcome == "released" or status == "succeeded":
                 self.db.backend.notify_submitted(conn)  # a task, or an assembly, to take
+            emit_status(conn, job_id)
         return True
 
     def complete(self, job_id: str, attempt: int, *, stats: dict, image_key: str) -> bool:
@@ -302,6 +306,7 @@ class Leases:
         for job_id in sorted({e[0] for e in expired}):
             tasks.lock_job(conn, job_id)
             tasks.settle(conn, job_id, now)
+            emit_status(conn, job_id)
         if expired:
             self.db.backend.notify_submitted(conn)
         mark_lost(self.db, conn, now)

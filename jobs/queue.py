@@ -23,6 +23,7 @@ import sqlalchemy as sa
 
 from jobs import routing, tasks
 from jobs.db import Database
+from jobs.events import emit_status
 from jobs.leases import end_claim
 from jobs.models import (
     FINISHED,
@@ -139,6 +140,7 @@ class JobQueue:
         tile_pixel_samples: int | None = None,
         tile_rows: int = 256,
         tiled: bool = False,
+        notify_url: str | None = None,
     ) -> tuple[Job, bool]:
         """Queue a job; ``(job, created)``. With an ``idempotency_key`` already used:
         the same ``body_sha256`` returns that job (``created`` False), another one
@@ -168,6 +170,7 @@ class JobQueue:
             "body_sha256": body_sha256,
             "expired": False,
             **routing.job_columns(name, labels, requires),
+            "notify_url": notify_url,  # checked by the caller (jobs.webhooks.check_url)
         }
 
         def insert(retrying: bool) -> tuple[Job, bool]:
@@ -190,6 +193,7 @@ class JobQueue:
                 conn.execute(jobs_t.insert().values({**row, "created_at": self.db.now(conn)}))
                 conn.execute(tasks_t.insert(), [{"job_id": job_id, **t} for t in planned])
                 self.db.backend.notify_submitted(conn)
+                emit_status(conn, job_id)
                 return get_job(conn, job_id), True
 
         return self.db.run(insert)
@@ -269,6 +273,7 @@ class JobQueue:
             for attempt in tasks.cancel_tasks(conn, job_id, now):
                 end_claim(conn, job_id, attempt, "cancelled", now)
                 worker_done(conn, job_id, attempt, succeeded=False)
+            emit_status(conn, job_id)
             return get_job(conn, job_id)
 
     def set_priority(self, job_id: str, priority: int) -> Job:
@@ -331,6 +336,7 @@ class JobQueue:
                 .values(max_attempts=max_attempts, **_RETRIED)
             )
             self.db.backend.notify_submitted(conn)
+            emit_status(conn, job_id)
             return get_job(conn, job_id)
 
     def frames(self, job_id: str) -> list[tasks.FrameInfo]:

@@ -25,6 +25,7 @@ SCHEMA_SILENT_RULES = re.compile(
     # Animation: what a path names, key order, a value of the field's kind, every frame.
     r"|must be ≥ frames\.start|animatable field|does not exist|leading zeros|defines no material"
     r"|animated by animate|sort the keys|, as \S+ is, got|needs frames|^frame \d+: "
+    r"|^notify_url: "  # the server's webhook allow-lists (service/api/notify.py)
 )
 
 

@@ -219,6 +219,8 @@ def test_every_operation_is_exercised(make_api):
         ("get", "/v1/jobs/{job_id}/frames/{frame}/image"),
         ("get", "/v1/workers"),
         ("get", "/v1/stats/queue"),
+        ("get", "/v1/jobs/{job_id}/events"),  # tests/service/test_events_api.py
+        ("get", "/v1/events"),
         ("post", "/v1/assets"),
         ("get", "/v1/assets/{asset_id}"),
         ("head", "/v1/assets/{asset_id}"),

@@ -25,6 +25,7 @@ from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api import farm_params as farm
 from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
+from service.api.notify import NotifyUrl, check_notify_url
 from service.api.routes.frames import ARCHIVES, VIDEOS, frames_answer
 from service.problems import Problem, body_too_large, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
@@ -157,7 +158,7 @@ def _get(store, job_id: str) -> Job:
 
 def _queue(
     store, settings, scene: Scene, fingerprint: str, priority: int, key: str | None, farm: dict,
-    tiled: bool = False,
+    tiled: bool = False, notify_url: str | None = None,
 ):  # fmt: skip
     """Queue the job: ``(job, created)``; a full queue is 429, a reused key 422."""
     try:
@@ -171,6 +172,7 @@ def _queue(
             max_attempts=settings.max_attempts,
             max_queue=settings.max_queue,
             **farm,
+            notify_url=notify_url,
         )
     except QueueFull as exc:
         # The store checks the Idempotency-Key first: a replay is answered even when full.
@@ -226,6 +228,7 @@ async def submit_job(
     name: farm.NameQuery = None,
     labels: farm.LabelsQuery = None,
     requires: farm.RequiresQuery = None,
+    notify_url: NotifyUrl = None,
 ):
     """Submit a scene: it is validated, then queued (202, Location: the job)."""
     if not _is_json(request.headers.get("content-type")):
@@ -235,6 +238,8 @@ async def submit_job(
             type="unsupported-media-type",
         )
     job_farm = farm.submit_values(name, labels, requires)
+    if notify_url is not None:
+        await run_in_threadpool(check_notify_url, settings, notify_url)
     body = await read_body(request, settings.max_body_bytes)
     # Parsing a large mesh is CPU work: keep it off the event loop.
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
@@ -243,9 +248,10 @@ async def submit_job(
     job, created = await run_in_threadpool(
         _queue, store, settings, scene,
         request_fingerprint(
-            body, priority=priority, farm={**farm.fingerprint(job_farm), "tiled": tiled}
+            body, priority=priority,
+            farm={**farm.fingerprint(job_farm), "tiled": tiled, "notify_url": notify_url},
         ),
-        priority, idempotency_key, job_farm, tiled,
+        priority, idempotency_key, job_farm, tiled, notify_url,
     )  # fmt: skip
     out = await run_in_threadpool(_job_out, request, job)
     response.status_code = 202 if created else 200
