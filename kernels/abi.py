@@ -26,6 +26,7 @@ __all__ = [
     "KINDS",
     "PRIMARY_HITS",
     "RENDER",
+    "RENDER_PIXELS",
     "SHADOW_EPSILON",
     "Param",
     "constant_options",
@@ -123,6 +124,9 @@ RENDER = GEOMETRY + _params(
     "max_depth:count spp_k:count shadows:count image:image"
 )
 PRIMARY_HITS = GEOMETRY + _params("camera:real4 width:count height:count ids:ids inst_ids:ids")
+# The pixel-list render (built with PIXEL_LIST): RENDER's inputs, the pixel
+# indices y * width + x, and a compact image of n_pixels RGB rows
+RENDER_PIXELS = RENDER[:-1] + _params("pixels:int n_pixels:count image:image")
 
 
 def params_header() -> str:
@@ -139,6 +143,7 @@ def params_header() -> str:
         f"#define GEOMETRY_INIT {{{init}}}\n"
         f"#define RENDER_PARAMS {joined(RENDER)}\n"
         f"#define PRIMARY_HITS_PARAMS {joined(PRIMARY_HITS)}\n"
+        f"#define RENDER_PIXELS_PARAMS {joined(RENDER_PIXELS)}\n"
     )
 
 

@@ -54,6 +54,7 @@ class Features:
     fp64: bool = False
     robust: bool = True
     packet: bool = True  # packets and BVHs; False: one lane per pixel, brute force ("plain")
+    pixel_list: bool = False  # also build render_pixels (kernels/error_estimate.py)
 
     def __post_init__(self):
         if self.max_depth is not None and not 0 <= self.max_depth <= 16:
@@ -92,6 +93,8 @@ class Features:
             "SPP_K": self.spp_k,
             "MANY_LIGHTS": self.many_lights,
             "BRUTE_FORCE": not self.packet,
+            # only when asked: the other variants' build options stay as they are
+            "PIXEL_LIST": self.pixel_list or None,
         }
         # int() of a bool or a range-checked int: only digits reach the compiler
         options = [f"-D{name}={int(value)}" for name, value in flags.items() if value is not None]

@@ -10,6 +10,7 @@ cancel.  Only the finished image crosses back to the host.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -176,6 +177,39 @@ class Renderer:
         sel = (ids >= 0) & (inst >= 0)
         result[sel] = dev.instance_ids[inst[sel]] + dev.shape_faces[index[sel]]
         return result
+
+    def render_pixels(self, scene: Scene, pixels: np.ndarray, *, robust: bool = True) -> np.ndarray:
+        """float32 (n, 3): ``scene``'s pixels ``pixels`` (indices y * width + x).
+
+        The same integrator as :meth:`render` at the scene's precision, in a
+        variant built with ``pixel_list`` (kernels/error_estimate.py uses it).
+        """
+        pixels = np.ascontiguousarray(pixels, dtype=np.int32)
+        cam, settings = scene.camera, scene.render
+        colours = np.zeros((len(pixels), 3), dtype=np.float32)
+        if len(pixels) == 0:
+            return colours
+        if pixels.min() < 0 or pixels.max() >= cam.width * cam.height:
+            raise ValueError("pixels must lie in 0 .. width * height - 1")
+        feats = dataclasses.replace(scene_features(scene, robust=robust), pixel_list=True)
+        feats, program, _, dev = self._prepare(scene, robust, feats, ())
+        try:
+            out = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, colours.nbytes)
+            values = {**dev.arrays, "width": cam.width, "height": cam.height, "image": out,
+                      "max_depth": settings.max_depth, "spp_k": settings.grid,
+                      "shadows": settings.shadows, "pixels": pixels,
+                      "n_pixels": len(pixels)}  # fmt: skip
+            kernel = cl.Kernel(program, "render_pixels")
+            # NOTE: the kernel does not own its arguments: keep them alive until it ran
+            args = abi.kernel_args(abi.RENDER_PIXELS, values, self._buffer)
+            kernel.set_args(*args)
+            grid = (_pad(-(-len(pixels) // feats.lanes)),)
+            cl.enqueue_nd_range_kernel(self.queue, kernel, grid, LOCAL_SIZE[:1])
+            cl.enqueue_copy(self.queue, colours, out)
+            del args
+        except cl.Error as exc:
+            raise RenderError(f"OpenCL error: {exc}") from exc
+        return colours
 
     def _run_tiles(self, kernel, width, height, blocks, tile_rows, spp, progress, cancelled):
         """Launch ``kernel`` in bands of whole block rows through the global offset.

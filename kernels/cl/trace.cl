@@ -346,18 +346,16 @@ inline void lane_pixels(int bx, int by, realv *px, realv *py) {
     *py = LANE_Y + (real)(by * BLOCK_H);
 }
 
-kernel void render(RENDER_PARAMS) {
-    int bx = get_global_id(0);
-    int by = get_global_id(1);
-    Geometry g = GEOMETRY_INIT;
+/* The lanes' colours at pixels (px, py): the average of the k x k regular grid
+ * of samples, offsets (i + 0.5) / k. */
+inline v3 pixel_colours(const Geometry *g, global const real4 *materials,
+                        global const real4 *lights, int n_lights, global const real4 *camera,
+                        int width, int height, realv px, realv py, int max_depth, int spp_k,
+                        int shadows) {
     real3 forward = camera[1].xyz;
     real3 right = camera[2].xyz;
     real3 up = camera[3].xyz;
     v3 origin = v3_splat(camera[0].xyz);
-    realv px, py;
-    lane_pixels(bx, by, &px, &py);
-
-    // Average the k x k regular grid of samples, offsets (i + 0.5) / k
     v3 sum = v3_splat((real3)(R(0)));
     for (int sy = 0; sy < GRID; ++sy) {
         for (int sx = 0; sx < GRID; ++sx) {
@@ -366,16 +364,27 @@ kernel void render(RENDER_PARAMS) {
             v3 d = v3_normalize(v3_make(forward.x + u * right.x + w * up.x,
                                         forward.y + u * right.y + w * up.y,
                                         forward.z + u * right.z + w * up.z));
-            v3 c = trace(&g, materials, lights, n_lights, camera[4].xyz, camera[5].xyz,
+            v3 c = trace(g, materials, lights, n_lights, camera[4].xyz, camera[5].xyz,
                          origin, d, max_depth, shadows);
             sum = v3_add(sum, c);
         }
     }
     realv scale = SPLAT(R(1) / (GRID * GRID));
+    return v3_make(sum.x * scale, sum.y * scale, sum.z * scale);
+}
+
+kernel void render(RENDER_PARAMS) {
+    int bx = get_global_id(0);
+    int by = get_global_id(1);
+    Geometry g = GEOMETRY_INIT;
+    realv px, py;
+    lane_pixels(bx, by, &px, &py);
+    v3 c = pixel_colours(&g, materials, lights, n_lights, camera, width, height, px, py,
+                         max_depth, spp_k, shadows);
     real r[LANES], gr[LANES], b[LANES];
-    VSTORE(sum.x * scale, r);
-    VSTORE(sum.y * scale, gr);
-    VSTORE(sum.z * scale, b);
+    VSTORE(c.x, r);
+    VSTORE(c.y, gr);
+    VSTORE(c.z, b);
     for (int k = 0; k < LANES; ++k) {
         int x = bx * BLOCK_W + k % BLOCK_W, y = by * BLOCK_H + k / BLOCK_W;
         if (x >= width || y >= height) continue;
@@ -385,6 +394,35 @@ kernel void render(RENDER_PARAMS) {
         image[i + 2] = (float)b[k];
     }
 }
+
+#if PIXEL_LIST
+/* Render the n_pixels pixels listed in ``pixels`` (y * width + x each), LANES
+ * entries per work-item, into ``image`` as compact RGB rows in list order (for
+ * kernels/error_estimate.py).  Lanes past the list repeat its last entry and
+ * write nothing; n_pixels >= 1. */
+kernel void render_pixels(RENDER_PIXELS_PARAMS) {
+    int base = get_global_id(0) * LANES;
+    Geometry g = GEOMETRY_INIT;
+    real fx[LANES], fy[LANES];
+    for (int k = 0; k < LANES; ++k) {
+        int p = pixels[min(base + k, n_pixels - 1)];
+        fx[k] = (real)(p % width);
+        fy[k] = (real)(p / width);
+    }
+    v3 c = pixel_colours(&g, materials, lights, n_lights, camera, width, height, VLOAD(fx),
+                         VLOAD(fy), max_depth, spp_k, shadows);
+    real r[LANES], gr[LANES], b[LANES];
+    VSTORE(c.x, r);
+    VSTORE(c.y, gr);
+    VSTORE(c.z, b);
+    for (int k = 0; k < LANES && base + k < n_pixels; ++k) {
+        size_t i = 3 * (size_t)(base + k);
+        image[i] = (float)r[k];
+        image[i + 1] = (float)gr[k];
+        image[i + 2] = (float)b[k];
+    }
+}
+#endif
 
 /* Write the primitive hit by the ray through each pixel's centre, as
  * kind << HIT_KIND_SHIFT | index, or -1 for a miss (for the accuracy suite). */

@@ -1,0 +1,190 @@
+"""Every job's own error estimate: an fp64 re-render of a sample of its pixels.
+
+After an fp32 render, :func:`estimate_error` re-renders a deterministic sample
+of the pixels with the fp64 kernel (``Renderer.render_pixels``) and compares
+them on display values, ``clamp(v, 0, 1)``.  A pixel is *bad* when a channel
+differs by more than 2/255 (a NaN or an infinity is bad), as the hard-case
+judge counts them (``benchmarks/hard_cases_judge.py``).
+
+What is estimated: the share of *all* pixels of the image whose fp32 value is
+beyond 2/255 of the fp64 kernel's, as a proxy for the float64 reference
+(docs/accuracy.md, "Error estimate", compares the two on the hard cases).
+
+The sample has two strata, which partition the image:
+
+``edge``
+    pixels whose display value differs from a 4-neighbour's by more than
+    ``edge_threshold`` in a channel (silhouettes, shadow edges, highlights:
+    where float32 goes wrong).  A seeded simple random sample of at most
+    ``edge_cap`` of them, or all of them (a census: their share is exact).
+``rest``
+    every other pixel, sampled on a stratified grid: one pixel per
+    ``block`` x ``block`` block, at an offset given by a hash of the block
+    and the seed (deterministic, no pattern aligned with the scene).
+
+The combined share weights each stratum's share by its size; its 95 % upper
+bound adds the strata's one-sided 97.5 % Clopper–Pearson bounds, weighted the
+same way (Bonferroni: both hold together with probability >= 95 %).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from kernels.scene import Scene
+
+__all__ = [
+    "DEFAULT_ESTIMATE",
+    "EstimateSettings",
+    "at_precision",
+    "display_values",
+    "error_stats",
+    "estimate_error",
+    "sample_pixels",
+    "upper_bound",
+]
+
+LSB = 1 / 255
+BAD_LEVEL = 2 * LSB  # a channel beyond this (display values) makes a pixel bad
+
+
+@dataclass(frozen=True)
+class EstimateSettings:
+    """How the sample is drawn; the defaults are the service's."""
+
+    block: int = 8  # one grid pixel per block x block pixels (1 in 64)
+    edge_cap: int = 4096  # at most this many edge pixels re-rendered
+    edge_threshold: float = 16 * LSB  # a neighbour this far apart makes an edge
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 1 <= self.block <= 256:
+            raise ValueError(f"block must be in 1..256, got {self.block!r}")
+        if self.edge_cap < 0:
+            raise ValueError(f"edge_cap must be >= 0, got {self.edge_cap!r}")
+
+
+DEFAULT_ESTIMATE = EstimateSettings()
+
+
+def at_precision(scene: Scene, precision: str) -> Scene:
+    """``scene`` rendered at ``precision`` ("fp32" or "fp64"), all else the same."""
+    render = scene.render.model_copy(update={"precision": precision})
+    return scene.model_copy(update={"render": render})
+
+
+def display_values(image: np.ndarray) -> np.ndarray:
+    return np.clip(np.nan_to_num(image.astype(np.float64), nan=0.0, posinf=1.0, neginf=0.0), 0, 1)
+
+
+def _hash(a: np.ndarray, b: np.ndarray, seed: int) -> np.ndarray:
+    """uint64 per (a, b): splitmix64 of the pair and the seed."""
+    with np.errstate(over="ignore"):
+        x = (a.astype(np.uint64) << np.uint64(32)) ^ b.astype(np.uint64)
+        x = x + np.uint64(seed & 0xFFFFFFFF) * np.uint64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return x ^ (x >> np.uint64(31))
+
+
+def grid_sample(width: int, height: int, block: int, seed: int) -> np.ndarray:
+    """Sorted pixel indices: one per block x block block (the last ones may be partial)."""
+    bx, by = np.meshgrid(np.arange(-(-width // block)), np.arange(-(-height // block)))
+    bx, by = bx.ravel(), by.ravel()
+    h = _hash(bx, by, seed)
+    bw = np.minimum(block, width - bx * block).astype(np.uint64)
+    bh = np.minimum(block, height - by * block).astype(np.uint64)
+    x = bx * block + (h % bw).astype(np.int64)
+    y = by * block + ((h >> np.uint64(32)) % bh).astype(np.int64)
+    return np.sort(y * width + x)
+
+
+def edge_mask(image: np.ndarray, threshold: float) -> np.ndarray:
+    """bool (h, w): a channel differs from a 4-neighbour's by more than ``threshold``."""
+    shown = display_values(image)
+    dx = np.abs(np.diff(shown, axis=1)).max(axis=2) > threshold
+    dy = np.abs(np.diff(shown, axis=0)).max(axis=2) > threshold
+    mask = ~np.isfinite(image).all(axis=2)
+    mask[:, 1:] |= dx
+    mask[:, :-1] |= dx
+    mask[1:, :] |= dy
+    mask[:-1, :] |= dy
+    return mask
+
+
+def sample_pixels(image: np.ndarray, settings: EstimateSettings):
+    """(grid pixels of the rest stratum, edge sample, edge stratum size); sorted indices."""
+    height, width = image.shape[:2]
+    edges = edge_mask(image, settings.edge_threshold).ravel()
+    grid = grid_sample(width, height, settings.block, settings.seed)
+    rest = grid[~edges[grid]]
+    candidates = np.flatnonzero(edges)
+    if len(candidates) > settings.edge_cap:
+        rng = np.random.default_rng(settings.seed)
+        candidates = np.sort(rng.choice(candidates, settings.edge_cap, replace=False))
+    return rest, candidates, int(edges.sum())
+
+
+def upper_bound(bad: int, n: int, confidence: float) -> float:
+    """One-sided Clopper–Pearson upper bound on a share, from ``bad`` of ``n``."""
+    if n == 0:
+        return 1.0
+    if bad >= n:
+        return 1.0
+    from scipy.stats import beta  # scipy.stats takes a while to import: only when needed
+
+    return float(beta.ppf(confidence, bad + 1, n - bad))
+
+
+def _stratum(err: np.ndarray, population: int) -> dict:
+    n, bad = len(err), int((err > BAD_LEVEL).sum())
+    census = n >= population
+    share = bad / n if n else 0.0
+    return {
+        "pixels": population,
+        "sample": n,
+        "bad": bad,
+        "share": share,
+        "upper": share if census else upper_bound(bad, n, 0.975),
+    }
+
+
+def error_stats(image: np.ndarray, pixels: np.ndarray, values: np.ndarray,
+                rest: int, edge_pixels: int, edge_population: int) -> dict:  # fmt: skip
+    """The estimate from the fp64 ``values`` at ``pixels``: the first ``rest`` are the
+    rest stratum's sample, the next ``edge_pixels`` the edge stratum's."""
+    ours = image.reshape(-1, 3)[pixels]
+    diff = np.abs(display_values(ours) - display_values(values))
+    diff[~np.isfinite(ours).all(axis=1)] = 1.0
+    err = diff.max(axis=1)
+    total = image.shape[0] * image.shape[1]
+    strata = {
+        "edge": _stratum(err[rest : rest + edge_pixels], edge_population),
+        "rest": _stratum(err[:rest], total - edge_population),
+    }
+    weights = {k: s["pixels"] / total for k, s in strata.items()}
+    return {
+        "reference": False,
+        "sample": len(pixels),
+        "max_diff": float(err.max()) if len(err) else 0.0,
+        "rms_diff": float(np.sqrt(np.mean(diff**2))) if len(err) else 0.0,
+        "bad_share": sum(weights[k] * s["share"] for k, s in strata.items()),
+        "bad_share_upper95": min(1.0, sum(weights[k] * s["upper"] for k, s in strata.items())),
+        "strata": strata,
+    }
+
+
+def estimate_error(renderer, scene: Scene, image: np.ndarray,
+                   settings: EstimateSettings | None = None) -> dict:  # fmt: skip
+    """``stats.error`` of ``image``, ``scene``'s fp32 render (docs/interfaces.md)."""
+    t0 = time.perf_counter()
+    settings = settings or DEFAULT_ESTIMATE
+    rest, edges, edge_population = sample_pixels(image, settings)
+    pixels = np.concatenate([rest, edges])
+    values = renderer.render_pixels(at_precision(scene, "fp64"), pixels)
+    stats = error_stats(image, pixels, values, len(rest), len(edges), edge_population)
+    stats["seconds"] = time.perf_counter() - t0
+    return stats
