@@ -45,6 +45,7 @@ import uuid
 from sqlalchemy.exc import SQLAlchemyError
 
 from jobs.assets import AssetStore, open_asset_store
+from jobs.error_budget import check_error
 from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
 from jobs.images import ImageStore, NotOwned
@@ -53,6 +54,7 @@ from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
+from kernels.error_estimate import DEFAULT_ESTIMATE, EstimateSettings
 from kernels.geocache import (
     DEFAULT_DEVICE_BYTES,
     DEFAULT_HOST_BYTES,
@@ -90,6 +92,8 @@ class Worker:
     ``geometry_dir``: this host's prepared-geometry cache (``kernels.geocache``; None:
     none), bounded by ``geometry_cache_bytes``; ``device_geometry_bytes`` bounds the
     shapes the worker's renderer keeps uploaded for repeat jobs.
+    ``error_estimate``: how an fp32 job's error is sampled (``jobs.error_budget``);
+    None: only jobs with an error budget are estimated.
     """
 
     def __init__(
@@ -115,6 +119,7 @@ class Worker:
         geometry_dir: str | os.PathLike | None = None,
         geometry_cache_bytes: int = DEFAULT_HOST_BYTES,
         device_geometry_bytes: int = DEFAULT_DEVICE_BYTES,
+        error_estimate: EstimateSettings | None = DEFAULT_ESTIMATE,  # None: off
     ):
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
@@ -149,6 +154,7 @@ class Worker:
         self._own_renderer = renderer is None
         self.geometry = _geometry_cache(geometry_dir, geometry_cache_bytes)
         self.device_geometry_bytes = device_geometry_bytes
+        self.error_estimate = error_estimate
         # Stopping is plain attributes (no locks): request_stop runs in signal handlers.
         self._stop_event = None  # run_forever's ``stop``
         self._stop_requested = False
@@ -247,6 +253,9 @@ class Worker:
                 result = renderer.render(
                     scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows
                 )
+                result = check_error(renderer, scene, result, self.error_estimate, lambda s:
+                    renderer.render(s, progress=progress, cancelled=cancelled,
+                                    tile_rows=self.tile_rows))  # fmt: skip
             except RenderCancelled:
                 if why == ["stop"] and self.store.release(job.id, attempt):
                     log.info("worker %s: job %s handed back to the queue", self.worker_id, job.id)

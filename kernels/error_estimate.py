@@ -45,6 +45,7 @@ __all__ = [
     "estimate_error",
     "sample_pixels",
     "upper_bound",
+    "with_error_options",
 ]
 
 LSB = 1 / 255
@@ -74,6 +75,16 @@ def at_precision(scene: Scene, precision: str) -> Scene:
     """``scene`` rendered at ``precision`` ("fp32" or "fp64"), all else the same."""
     render = scene.render.model_copy(update={"precision": precision})
     return scene.model_copy(update={"render": render})
+
+
+def with_error_options(scene: Scene, max_error: float | None, estimate: bool = True) -> Scene:
+    """``scene`` with a job's ``?max_error=`` (None: the scene's own) and opt-out."""
+    update = {} if max_error is None else {"max_error": float(max_error)}
+    if not estimate:
+        update["error_estimate"] = False
+    if not update:
+        return scene
+    return scene.model_copy(update={"render": scene.render.model_copy(update=update)})
 
 
 def display_values(image: np.ndarray) -> np.ndarray:

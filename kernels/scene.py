@@ -144,6 +144,10 @@ class RenderSettings(Model):
     max_depth: integer(ge=0, le=16) = 0
     shadows: Annotated[bool, Strict()] = False
     precision: Literal["fp32", "fp64"] = "fp32"
+    # error estimate (kernels/error_estimate.py): the share of pixels beyond 2/255
+    # tolerated (None: any), and whether the service estimates at all
+    max_error: Annotated[Real, Field(ge=0, le=1)] | None = None
+    error_estimate: Annotated[bool, Strict()] = True
 
     @field_validator("samples_per_pixel")
     @classmethod
@@ -157,6 +161,16 @@ class RenderSettings(Model):
     def grid(self) -> int:
         """k, the side of the regular k × k sample grid."""
         return math.isqrt(self.samples_per_pixel)
+
+    @model_serializer(mode="wrap")
+    def _drop_defaults(self, handler: SerializerFunctionWrapHandler) -> dict:
+        """Without an error budget or opt-out, the settings dump as before."""
+        out = handler(self)
+        if out.get("max_error") is None:
+            out.pop("max_error", None)
+        if out.get("error_estimate") is True:
+            out.pop("error_estimate", None)
+        return out
 
 
 class Output(Model):

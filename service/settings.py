@@ -27,6 +27,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from jobs.housekeeping import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
 from jobs.images import MAX_CONVERT_PIXELS
+from kernels.error_estimate import EstimateSettings
 from kernels.geocache import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.scene import SceneLimits
 
@@ -141,6 +142,19 @@ class Settings(BaseSettings):
         DEFAULT_DEVICE_BYTES,
         description="bytes of uploaded shapes each worker keeps in device memory for "
         "repeat jobs, least recently used evicted first",
+    )
+
+    # --- error estimate (an fp64 re-render of a sample of each fp32 job; jobs/error_budget.py)
+    error_estimate: bool = Field(
+        True,
+        description="estimate each fp32 job's error from an fp64 re-render of a sample of "
+        "its pixels (stats.error); false: only jobs with an error budget are estimated",
+    )
+    error_estimate_block: Annotated[int, Field(ge=1, le=256)] = Field(
+        8, description="the estimate's grid takes one pixel per block x block pixels"
+    )
+    error_estimate_edge_cap: Annotated[int, Field(ge=0, le=1 << 20)] = Field(
+        4096, description="at most this many edge pixels are added to the estimate's sample"
     )
 
     # --- limits
@@ -296,7 +310,16 @@ class Settings(BaseSettings):
             "geometry_dir": self.data_dir / "geometry-cache",
             "geometry_cache_bytes": self.geometry_cache_bytes,
             "device_geometry_bytes": self.device_geometry_bytes,
+            # error estimate
+            "error_estimate": self.estimate_settings(),
         }
+
+    def estimate_settings(self) -> EstimateSettings | None:
+        """The worker's ``kernels.error_estimate.EstimateSettings``, or None when off."""
+        if not self.error_estimate:
+            return None
+        return EstimateSettings(block=self.error_estimate_block,
+                                edge_cap=self.error_estimate_edge_cap)  # fmt: skip
 
     def worker_environment(self) -> dict[str, str]:
         """``BRASS_*`` variables that give a child ``brass worker`` these settings.

@@ -105,6 +105,9 @@ class TileCounter:
 
         return self.inner.render(scene, progress=on_tile, cancelled=cancelled, tile_rows=tile_rows)
 
+    def render_pixels(self, scene, pixels):
+        return self.inner.render_pixels(scene, pixels)
+
 
 def wait_for(predicate, timeout: float = 30.0, interval: float = 0.02, what: str | None = None):
     """Poll ``predicate`` until it returns something truthy; that value."""

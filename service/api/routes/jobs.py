@@ -21,6 +21,7 @@ from jobs.models import (
     JobStatus,
     QueueFull,
 )
+from kernels.error_estimate import with_error_options
 from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
@@ -94,11 +95,13 @@ def _job_out(request: Request, job: Job) -> JobOut:
     return out
 
 
-def request_fingerprint(body: bytes, *, priority: int) -> str:
+def request_fingerprint(body: bytes, *, priority: int, **options) -> str:
     """What an Idempotency-Key is compared on: the body and the query parameters, by
     value (``?priority=05`` is ``?priority=5``). With every parameter at its default it
-    is the body's SHA-256 alone, as for jobs stored before parameters counted."""
+    is the body's SHA-256 alone, as for jobs stored before parameters counted.
+    ``options``: other parameters, None where at their default."""
     params = {"priority": priority} if priority != 0 else {}
+    params.update((k, v) for k, v in options.items() if v is not None)
     digest = hashlib.sha256()
     if params:
         digest.update(json.dumps(params, sort_keys=True).encode() + b"\n")
@@ -166,7 +169,7 @@ def _queue(store, settings, scene: Scene, fingerprint: str, priority: int, key: 
         raise Problem(
             422,
             "this Idempotency-Key was already used with a different request body or "
-            "query parameters (priority)",
+            "query parameters (priority, max_error, error_estimate)",
             type="idempotency-key-reused",
             title="Idempotency-Key reused",
         ) from None
@@ -201,7 +204,16 @@ async def submit_job(
             min_length=1, max_length=255, description="the same key and body return the same job"
         ),
     ] = None,
-):
+    # error estimate (docs/service.md, "Error estimate")
+    max_error: Annotated[
+        float | None,
+        Query(ge=0, le=1, description="share of pixels beyond 2/255 tolerated; over the "
+              "fp32 estimate's 95 % bound the job is rendered in fp64 (overrides render.max_error)"),
+    ] = None,
+    error_estimate: Annotated[
+        bool, Query(description="false: no error estimate for this job (unless it has a budget)")
+    ] = True,
+):  # fmt: skip
     """Submit a scene: it is validated, then queued (202, Location: the job)."""
     if not _is_json(request.headers.get("content-type")):
         raise Problem(
@@ -214,9 +226,11 @@ async def submit_job(
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
     # A mesh by asset must name a stored one; its size counts against the limits.
     await run_in_threadpool(check_scene_assets, scene, assets, settings.scene_limits)
+    scene = with_error_options(scene, max_error, error_estimate)
+    fingerprint = request_fingerprint(body, priority=priority, max_error=max_error,
+                                      error_estimate=None if error_estimate else False)  # fmt: skip
     job, created = await run_in_threadpool(
-        _queue, store, settings, scene, request_fingerprint(body, priority=priority),
-        priority, idempotency_key,
+        _queue, store, settings, scene, fingerprint, priority, idempotency_key,
     )  # fmt: skip
     out = _job_out(request, job)
     response.status_code = 202 if created else 200
