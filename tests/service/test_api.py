@@ -88,6 +88,19 @@ def test_priority(api):
     assert_problem(submit(api, priority=10**9), 422, "query.priority")
 
 
+def test_max_error_and_the_estimate_opt_out_go_with_the_job(api):
+    """?max_error= and ?error_estimate=false reach the stored scene (docs/service.md)."""
+    job = submit(api, max_error=0.001, error_estimate="false").json()
+    render = api.app.state.store.get(job["id"]).scene["render"]
+    assert render["max_error"] == 0.001 and render["error_estimate"] is False
+    plain = api.app.state.store.get(submit(api).json()["id"]).scene["render"]
+    assert "max_error" not in plain and "error_estimate" not in plain
+    assert_problem(submit(api, max_error=2), 422, "query.max_error")
+    key = {"Idempotency-Key": "k-err"}
+    assert submit(api, headers=key).status_code == 202
+    assert_problem(submit(api, headers=key, max_error=0.01), 422, "Idempotency-Key")
+
+
 # --- bad scenes: 4xx with the field named, nothing enqueued
 
 BAD_SCENES = {
