@@ -31,15 +31,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from kernels.scene import Scene
+if TYPE_CHECKING:  # the CLI client imports describe() without the scene model
+    from kernels.scene import Scene
 
 __all__ = [
     "DEFAULT_ESTIMATE",
     "EstimateSettings",
     "at_precision",
+    "describe",
     "display_values",
     "error_stats",
     "estimate_error",
@@ -199,3 +202,22 @@ def estimate_error(renderer, scene: Scene, image: np.ndarray,
     stats = error_stats(image, pixels, values, len(rest), len(edges), edge_population)
     stats["seconds"] = time.perf_counter() - t0
     return stats
+
+
+def describe(stats: dict) -> str | None:
+    """One line on a job's ``stats.error`` and precision for the CLI; None without them."""
+    error = stats.get("error")
+    if error is None:
+        return None
+    why = f"{stats.get('precision', '?')}: {stats.get('precision_reason', '')}"
+    if "unavailable" in error:
+        return f"  error estimate unavailable ({error['unavailable']}); {why}"
+    if error.get("reference"):
+        error = error.get("fp32")
+        if error is None:
+            return f"  error: fp64, the reference itself; {why}"
+    return (
+        f"  error: {100 * error['bad_share']:.2f} % of pixels beyond 2/255 of fp64 "
+        f"(95 % bound {100 * error['bad_share_upper95']:.2f} %), max {error['max_diff']:.4f}, "
+        f"{error['sample']} pixels sampled in {error['seconds'] * 1e3:.0f} ms; {why}"
+    )

@@ -114,6 +114,10 @@ def _save(job, output: str | None) -> None:
         f"{out}: job {job.id}, render {(stats.get('render_seconds') or 0) * 1e3:.1f} ms, "
         f"{stats.get('mrays_per_s') or 0:.1f} Mrays/s on {stats.get('device', '?')}"
     )
+    from kernels.error_estimate import describe  # numpy only: light enough for the client
+
+    if (line := describe(stats)) is not None:
+        print(line)
 
 
 def cmd_submit(args: argparse.Namespace) -> int:

@@ -26,6 +26,7 @@ def _device(args: argparse.Namespace) -> str | None:
 def cmd_render(args: argparse.Namespace) -> int:
     """Render a scene file locally and write the image (whole, or not at all)."""
     from brass.scene import load_scene
+    from kernels.error_estimate import describe
     from kernels.scene import SceneError
 
     fmt = common.output_format(args.output)
@@ -57,11 +58,14 @@ def cmd_render(args: argparse.Namespace) -> int:
         f"kernel {stats['kernel_seconds'] * 1e3:.1f} ms), "
         f"{stats['mrays_per_s']:.1f} Mrays/s on {stats['device']}"
     )
+    if (line := describe(stats)) is not None:
+        print(line)
     return EXIT_OK
 
 
 def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     """Render with a progress bar, write the image: its stats, or an exit status."""
+    from jobs.error_budget import check_error
     from kernels.image import write_image
     from kernels.render import Renderer, RenderError
 
@@ -69,8 +73,13 @@ def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     device = args.device if args.device is not None else settings.device
     try:
         with Progress("render", enabled=not args.quiet) as bar:
-            result = Renderer(device).render(scene, robust=not args.naive, progress=bar.update,
-                                             tile_rows=settings.tile_rows)  # fmt: skip
+            renderer = Renderer(device)
+            result = renderer.render(scene, robust=not args.naive, progress=bar.update,
+                                     tile_rows=settings.tile_rows)  # fmt: skip
+            if not args.naive:  # the estimate and budget of a worker (jobs/error_budget.py)
+                result = check_error(renderer, scene, result, settings.estimate_settings(),
+                                     lambda s: renderer.render(s, progress=bar.update,
+                                                               tile_rows=settings.tile_rows))  # fmt: skip
     except RenderError as exc:
         return fail(EXIT_FAILED, f"render failed: {exc}")
     except RuntimeError as exc:  # DeviceNotFound

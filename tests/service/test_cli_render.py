@@ -53,6 +53,18 @@ def test_render_writes_each_format(tmp_path, ext):
         assert meta["brass:kernel"].startswith("spheres=3 planes=1")
 
 
+def test_render_reports_its_error_estimate(tmp_path):
+    scene_path, _ = small_scene(tmp_path)
+    res = brass("render", str(scene_path), "-o", str(tmp_path / "e.png"))
+    assert res.returncode == 0, res.stderr
+    assert re.search(r"error: [\d.]+ % of pixels beyond 2/255 of fp64 \(95 % bound", res.stdout)
+    assert "fp32: the scene asks for fp32" in res.stdout
+    off = brass("render", str(scene_path), "-o", str(tmp_path / "f.png"),
+                env={"BRASS_ERROR_ESTIMATE": "false"})  # fmt: skip
+    assert off.returncode == 0, off.stderr
+    assert "error:" not in off.stdout
+
+
 def test_truncate_quantization_is_the_seeds(tmp_path):
     scene_path, scene = small_scene(tmp_path, "brass-sphere.json")
     out = tmp_path / "seed.png"
