@@ -62,6 +62,9 @@ class EstimateSettings:
     block: int = 8  # one grid pixel per block x block pixels (1 in 64)
     edge_cap: int = 4096  # at most this many edge pixels re-rendered
     edge_threshold: float = 16 * LSB  # a neighbour this far apart makes an edge
+    # neighbouring blocks' grid pixels this far apart are searched for edges; above
+    # edge_threshold, as smooth shading changes that much over a block or two
+    block_threshold: float = 64 * LSB
     seed: int = 0
 
     def __post_init__(self):
@@ -105,7 +108,8 @@ def _hash(a: np.ndarray, b: np.ndarray, seed: int) -> np.ndarray:
 
 
 def grid_sample(width: int, height: int, block: int, seed: int) -> np.ndarray:
-    """Sorted pixel indices: one per block x block block (the last ones may be partial)."""
+    """Pixel indices, one per block x block block (the last ones may be partial), in
+    block-row-major order."""
     bx, by = np.meshgrid(np.arange(-(-width // block)), np.arange(-(-height // block)))
     bx, by = bx.ravel(), by.ravel()
     h = _hash(bx, by, seed)
@@ -113,12 +117,14 @@ def grid_sample(width: int, height: int, block: int, seed: int) -> np.ndarray:
     bh = np.minimum(block, height - by * block).astype(np.uint64)
     x = bx * block + (h % bw).astype(np.int64)
     y = by * block + ((h >> np.uint64(32)) % bh).astype(np.int64)
-    return np.sort(y * width + x)
+    return y * width + x
 
 
 def edge_mask(image: np.ndarray, threshold: float) -> np.ndarray:
-    """bool (h, w): a channel differs from a 4-neighbour's by more than ``threshold``."""
-    shown = display_values(image)
+    """bool (h, w): a channel differs from a 4-neighbour's by more than ``threshold``
+    (display values, float32), or the pixel is not finite."""
+    shown = np.clip(np.nan_to_num(image.astype(np.float32), nan=0.0), 0, 1)
+    threshold = np.float32(threshold)
     dx = np.abs(np.diff(shown, axis=1)).max(axis=2) > threshold
     dy = np.abs(np.diff(shown, axis=0)).max(axis=2) > threshold
     mask = ~np.isfinite(image).all(axis=2)
@@ -129,17 +135,73 @@ def edge_mask(image: np.ndarray, threshold: float) -> np.ndarray:
     return mask
 
 
+def _blocks_apart(shown: np.ndarray, finite: np.ndarray, threshold) -> np.ndarray:
+    """bool (by, bx): blocks whose grid pixel is not finite or differs from a
+    4-neighbouring block's by more than ``threshold``, both blocks marked."""
+    marked = ~finite
+    dx = np.abs(shown[:, 1:] - shown[:, :-1]).max(axis=2) > threshold
+    dy = np.abs(shown[1:] - shown[:-1]).max(axis=2) > threshold
+    marked[:, 1:] |= dx
+    marked[:, :-1] |= dx
+    marked[1:] |= dy
+    marked[:-1] |= dy
+    return marked
+
+
+def find_edges(image: np.ndarray, grid: np.ndarray, block: int, threshold: float,
+               block_threshold: float) -> np.ndarray:  # fmt: skip
+    """Sorted indices of the edge stratum: in the blocks :func:`_blocks_apart` marks
+    from the grid pixels alone (at ``block_threshold``), the pixels of
+    :func:`edge_mask` (at ``threshold``).
+
+    The work is proportional to the marked blocks, not to the image (a full
+    pass over a 1920 x 1080 image takes longer than the seed scene's render).
+    An edge thinner than a block between two grid pixels may go unmarked: it
+    stays in the rest stratum, which the grid samples without bias.
+    """
+    height, width = image.shape[:2]
+    flat = image.reshape(-1, 3)
+    nbx, nby = -(-width // block), -(-height // block)
+    samples = flat[grid.reshape(nby, nbx)]  # grid_sample's order is block-row-major
+    finite = np.isfinite(samples).all(axis=2)
+    shown = np.clip(np.nan_to_num(samples, nan=0.0), 0, 1)
+    by, bx = np.nonzero(_blocks_apart(shown, finite, np.float32(block_threshold)))
+    if len(by) == 0:
+        return np.zeros(0, np.int64)
+    oy, ox = np.divmod(np.arange(block * block), block)
+    x = (bx[:, None] * block + ox).ravel()
+    y = (by[:, None] * block + oy).ravel()
+    keep = (x < width) & (y < height)
+    x, y = x[keep], y[keep]
+    p = y * width + x
+    centre = flat[p]
+    edge = ~np.isfinite(centre).all(axis=1)
+    c = _shown(centre)
+    threshold = np.float32(threshold)
+    for ok, q in ((x > 0, p - 1), (x + 1 < width, p + 1), (y > 0, p - width),
+                  (y + 1 < height, p + width)):  # fmt: skip
+        d = np.abs(c - _shown(flat[np.where(ok, q, p)]))
+        edge |= ok & (np.maximum(np.maximum(d[:, 0], d[:, 1]), d[:, 2]) > threshold)
+    return np.sort(p[edge])
+
+
+def _shown(v: np.ndarray) -> np.ndarray:
+    """float32 display values, NaN as 0 (cheaper than nan_to_num: clip takes the infinities)."""
+    return np.clip(np.where(np.isnan(v), np.float32(0), v), 0, 1)
+
+
 def sample_pixels(image: np.ndarray, settings: EstimateSettings):
     """(grid pixels of the rest stratum, edge sample, edge stratum size); sorted indices."""
     height, width = image.shape[:2]
-    edges = edge_mask(image, settings.edge_threshold).ravel()
     grid = grid_sample(width, height, settings.block, settings.seed)
-    rest = grid[~edges[grid]]
-    candidates = np.flatnonzero(edges)
+    edge_pixels = find_edges(image, grid, settings.block, settings.edge_threshold,
+                             settings.block_threshold)  # fmt: skip
+    rest = np.setdiff1d(grid, edge_pixels, assume_unique=True)  # sorted
+    candidates = edge_pixels
     if len(candidates) > settings.edge_cap:
         rng = np.random.default_rng(settings.seed)
         candidates = np.sort(rng.choice(candidates, settings.edge_cap, replace=False))
-    return rest, candidates, int(edges.sum())
+    return rest, candidates, len(edge_pixels)
 
 
 def upper_bound(bad: int, n: int, confidence: float) -> float:

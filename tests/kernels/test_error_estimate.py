@@ -17,6 +17,7 @@ from kernels.error_estimate import (
     edge_mask,
     error_stats,
     estimate_error,
+    find_edges,
     grid_sample,
     sample_pixels,
     upper_bound,
@@ -67,6 +68,19 @@ def test_edges_are_where_neighbours_differ():
     image[:, 4:] = 1.0
     mask = edge_mask(image, 0.5)
     assert mask[:, 3:5].all() and not mask[:, :3].any() and not mask[:, 5:].any()
+
+
+def test_the_edge_stratum_is_edge_pixels_found_from_the_grid(renderer):
+    """find_edges searches only marked blocks: a subset of the full edge mask, and on
+    a silhouette scene nearly all of it."""
+    image = renderer.render(brass_sphere(320, 180)).image
+    image[5, 7] = np.nan  # a bad pixel is an edge wherever it is found
+    s = EstimateSettings()
+    grid = grid_sample(320, 180, s.block, s.seed)
+    found = find_edges(image, grid, s.block, s.edge_threshold, s.block_threshold)
+    full = edge_mask(image, s.edge_threshold).ravel()
+    assert full[found].all() and len(found) >= 0.9 * full.sum()
+    assert np.array_equal(found, np.unique(found))
 
 
 def test_upper_bound_is_clopper_pearson():
