@@ -13,10 +13,12 @@ beyond 2/255 of the fp64 kernel's, as a proxy for the float64 reference
 The sample has two strata, which partition the image:
 
 ``edge``
-    pixels whose display value differs from a 4-neighbour's by more than
-    ``edge_threshold`` in a channel (silhouettes, shadow edges, highlights:
-    where float32 goes wrong).  A seeded simple random sample of at most
-    ``edge_cap`` of them, or all of them (a census: their share is exact).
+    every pixel of the *edge blocks*: the ``block`` x ``block`` blocks whose grid
+    pixel (below) differs from a 4-neighbouring block's by more than
+    ``block_threshold`` in a channel, or is not finite (silhouettes, shadow
+    edges, highlights: where float32 goes wrong).  A seeded simple random
+    sample of at most ``edge_cap`` of them, or all of them (a census: their
+    share is exact).
 ``rest``
     every other pixel, sampled on a stratified grid: one pixel per
     ``block`` x ``block`` block, at an offset given by a hash of the block
@@ -61,9 +63,8 @@ class EstimateSettings:
 
     block: int = 8  # one grid pixel per block x block pixels (1 in 64)
     edge_cap: int = 4096  # at most this many edge pixels re-rendered
-    edge_threshold: float = 16 * LSB  # a neighbour this far apart makes an edge
-    # neighbouring blocks' grid pixels this far apart are searched for edges; above
-    # edge_threshold, as smooth shading changes that much over a block or two
+    # neighbouring blocks whose grid pixels are this far apart (a channel, display
+    # values) are edge blocks; smooth shading changes by 16/255 over a block or two
     block_threshold: float = 64 * LSB
     seed: int = 0
 
@@ -120,21 +121,6 @@ def grid_sample(width: int, height: int, block: int, seed: int) -> np.ndarray:
     return y * width + x
 
 
-def edge_mask(image: np.ndarray, threshold: float) -> np.ndarray:
-    """bool (h, w): a channel differs from a 4-neighbour's by more than ``threshold``
-    (display values, float32), or the pixel is not finite."""
-    shown = np.clip(np.nan_to_num(image.astype(np.float32), nan=0.0), 0, 1)
-    threshold = np.float32(threshold)
-    dx = np.abs(np.diff(shown, axis=1)).max(axis=2) > threshold
-    dy = np.abs(np.diff(shown, axis=0)).max(axis=2) > threshold
-    mask = ~np.isfinite(image).all(axis=2)
-    mask[:, 1:] |= dx
-    mask[:, :-1] |= dx
-    mask[1:, :] |= dy
-    mask[:-1, :] |= dy
-    return mask
-
-
 def _blocks_apart(shown: np.ndarray, finite: np.ndarray, threshold) -> np.ndarray:
     """bool (by, bx): blocks whose grid pixel is not finite or differs from a
     4-neighbouring block's by more than ``threshold``, both blocks marked."""
@@ -148,60 +134,47 @@ def _blocks_apart(shown: np.ndarray, finite: np.ndarray, threshold) -> np.ndarra
     return marked
 
 
-def find_edges(image: np.ndarray, grid: np.ndarray, block: int, threshold: float,
-               block_threshold: float) -> np.ndarray:  # fmt: skip
-    """Sorted indices of the edge stratum: in the blocks :func:`_blocks_apart` marks
-    from the grid pixels alone (at ``block_threshold``), the pixels of
-    :func:`edge_mask` (at ``threshold``).
-
-    The work is proportional to the marked blocks, not to the image (a full
-    pass over a 1920 x 1080 image takes longer than the seed scene's render).
-    An edge thinner than a block between two grid pixels may go unmarked: it
-    stays in the rest stratum, which the grid samples without bias.
-    """
+def edge_blocks(image: np.ndarray, grid: np.ndarray, block: int, threshold: float):
+    """(by, bx) of the blocks :func:`_blocks_apart` marks from the grid pixels alone."""
     height, width = image.shape[:2]
-    flat = image.reshape(-1, 3)
     nbx, nby = -(-width // block), -(-height // block)
-    samples = flat[grid.reshape(nby, nbx)]  # grid_sample's order is block-row-major
+    samples = image.reshape(-1, 3)[grid.reshape(nby, nbx)]  # grid is block-row-major
     finite = np.isfinite(samples).all(axis=2)
-    shown = np.clip(np.nan_to_num(samples, nan=0.0), 0, 1)
-    by, bx = np.nonzero(_blocks_apart(shown, finite, np.float32(block_threshold)))
-    if len(by) == 0:
-        return np.zeros(0, np.int64)
-    oy, ox = np.divmod(np.arange(block * block), block)
-    x = (bx[:, None] * block + ox).ravel()
-    y = (by[:, None] * block + oy).ravel()
-    keep = (x < width) & (y < height)
-    x, y = x[keep], y[keep]
-    p = y * width + x
-    centre = flat[p]
-    edge = ~np.isfinite(centre).all(axis=1)
-    c = _shown(centre)
-    threshold = np.float32(threshold)
-    for ok, q in ((x > 0, p - 1), (x + 1 < width, p + 1), (y > 0, p - width),
-                  (y + 1 < height, p + width)):  # fmt: skip
-        d = np.abs(c - _shown(flat[np.where(ok, q, p)]))
-        edge |= ok & (np.maximum(np.maximum(d[:, 0], d[:, 1]), d[:, 2]) > threshold)
-    return np.sort(p[edge])
-
-
-def _shown(v: np.ndarray) -> np.ndarray:
-    """float32 display values, NaN as 0 (cheaper than nan_to_num: clip takes the infinities)."""
-    return np.clip(np.where(np.isnan(v), np.float32(0), v), 0, 1)
+    shown = np.clip(np.where(np.isnan(samples), np.float32(0), samples), 0, 1)
+    return np.nonzero(_blocks_apart(shown, finite, np.float32(threshold)))
 
 
 def sample_pixels(image: np.ndarray, settings: EstimateSettings):
-    """(grid pixels of the rest stratum, edge sample, edge stratum size); sorted indices."""
+    """(rest stratum's grid pixels, edge stratum's sample, edge stratum size).
+
+    The edge stratum is every pixel of the blocks :func:`edge_blocks` marks: the
+    host work follows the sample, not the image (a gradient over a 1920 x 1080
+    image in numpy takes longer than the seed scene's render).  Its sample is
+    drawn uniformly without replacement (seeded), or is all of it if it is small.
+    """
     height, width = image.shape[:2]
-    grid = grid_sample(width, height, settings.block, settings.seed)
-    edge_pixels = find_edges(image, grid, settings.block, settings.edge_threshold,
-                             settings.block_threshold)  # fmt: skip
-    rest = np.setdiff1d(grid, edge_pixels, assume_unique=True)  # sorted
-    candidates = edge_pixels
-    if len(candidates) > settings.edge_cap:
-        rng = np.random.default_rng(settings.seed)
-        candidates = np.sort(rng.choice(candidates, settings.edge_cap, replace=False))
-    return rest, candidates, len(edge_pixels)
+    block = settings.block
+    grid = grid_sample(width, height, block, settings.seed)
+    by, bx = edge_blocks(image, grid, block, settings.block_threshold)
+    marked = np.zeros(grid.shape, bool)
+    marked[by * -(-width // block) + bx] = True
+    rest = np.sort(grid[~marked])
+    # the marked blocks' sizes (the last column and row may be partial)
+    bw = np.minimum(block, width - bx * block)
+    bh = np.minimum(block, height - by * block)
+    sizes = bw * bh
+    population = int(sizes.sum())
+    take = min(population, settings.edge_cap)
+    if take == 0:
+        return rest, np.zeros(0, np.int64), population
+    picks = np.random.default_rng(settings.seed).choice(population, take, replace=False)
+    # pick -> (block, offset within it), by the blocks' cumulative sizes
+    starts = np.cumsum(sizes) - sizes
+    k = np.searchsorted(starts, picks, side="right") - 1
+    off = picks - starts[k]
+    x = bx[k] * block + off % bw[k]
+    y = by[k] * block + off // bw[k]
+    return rest, np.sort(y * width + x), population
 
 
 def upper_bound(bad: int, n: int, confidence: float) -> float:

@@ -14,10 +14,9 @@ from kernels.error_estimate import (
     EstimateSettings,
     at_precision,
     display_values,
-    edge_mask,
+    edge_blocks,
     error_stats,
     estimate_error,
-    find_edges,
     grid_sample,
     sample_pixels,
     upper_bound,
@@ -63,24 +62,28 @@ def test_grid_takes_one_pixel_per_block_deterministically():
     assert (x < width).all() and (y < height).all()
 
 
-def test_edges_are_where_neighbours_differ():
-    image = np.zeros((6, 8, 3), np.float32)
-    image[:, 4:] = 1.0
-    mask = edge_mask(image, 0.5)
-    assert mask[:, 3:5].all() and not mask[:, :3].any() and not mask[:, 5:].any()
+def test_edge_blocks_are_where_grid_neighbours_differ():
+    image = np.zeros((24, 32, 3), np.float32)
+    image[:, 16:] = 1.0  # a step between block columns 1 and 2
+    image[16:, :8] = np.nan  # a bad block
+    s = EstimateSettings(block=8)
+    by, bx = edge_blocks(image, grid_sample(32, 24, s.block, s.seed), s.block,
+                         s.block_threshold)  # fmt: skip
+    marked = set(zip(by.tolist(), bx.tolist(), strict=True))
+    assert marked == {(r, c) for r in range(3) for c in (1, 2)} | {(2, 0)}
 
 
-def test_the_edge_stratum_is_edge_pixels_found_from_the_grid(renderer):
-    """find_edges searches only marked blocks: a subset of the full edge mask, and on
-    a silhouette scene nearly all of it."""
+def test_the_edge_sample_lies_in_the_edge_blocks(renderer):
     image = renderer.render(brass_sphere(320, 180)).image
-    image[5, 7] = np.nan  # a bad pixel is an edge wherever it is found
-    s = EstimateSettings()
+    s = EstimateSettings(edge_cap=500)
+    rest, edges, population = sample_pixels(image, s)
     grid = grid_sample(320, 180, s.block, s.seed)
-    found = find_edges(image, grid, s.block, s.edge_threshold, s.block_threshold)
-    full = edge_mask(image, s.edge_threshold).ravel()
-    assert full[found].all() and len(found) >= 0.9 * full.sum()
-    assert np.array_equal(found, np.unique(found))
+    by, bx = edge_blocks(image, grid, s.block, s.block_threshold)
+    blocks = set(zip(by.tolist(), bx.tolist(), strict=True))
+    assert len(edges) == 500 == len(np.unique(edges)) and population <= 64 * len(blocks)
+    assert {(int(p) // 320 // 8, int(p) % 320 // 8) for p in edges} <= blocks
+    assert not {(int(p) // 320 // 8, int(p) % 320 // 8) for p in rest} & blocks
+    assert len(rest) + len(blocks) == len(grid)
 
 
 def test_upper_bound_is_clopper_pearson():
