@@ -121,12 +121,23 @@ def grid_sample(width: int, height: int, block: int, seed: int) -> np.ndarray:
     return y * width + x
 
 
+def _shown(v: np.ndarray) -> np.ndarray:
+    """float32 display values, NaN as 0 (clip takes the infinities to 0 and 1)."""
+    v = v.astype(np.float32, copy=False)
+    return np.clip(np.where(np.isnan(v), np.float32(0), v), 0, 1)
+
+
+def _channel_max(d: np.ndarray) -> np.ndarray:
+    """The largest channel of (..., 3) ``d`` (faster than max(axis=-1) over 3)."""
+    return np.maximum(np.maximum(d[..., 0], d[..., 1]), d[..., 2])
+
+
 def _blocks_apart(shown: np.ndarray, finite: np.ndarray, threshold) -> np.ndarray:
     """bool (by, bx): blocks whose grid pixel is not finite or differs from a
     4-neighbouring block's by more than ``threshold``, both blocks marked."""
     marked = ~finite
-    dx = np.abs(shown[:, 1:] - shown[:, :-1]).max(axis=2) > threshold
-    dy = np.abs(shown[1:] - shown[:-1]).max(axis=2) > threshold
+    dx = _channel_max(np.abs(shown[:, 1:] - shown[:, :-1])) > threshold
+    dy = _channel_max(np.abs(shown[1:] - shown[:-1])) > threshold
     marked[:, 1:] |= dx
     marked[:, :-1] |= dx
     marked[1:] |= dy
@@ -139,8 +150,8 @@ def edge_blocks(image: np.ndarray, grid: np.ndarray, block: int, threshold: floa
     height, width = image.shape[:2]
     nbx, nby = -(-width // block), -(-height // block)
     samples = image.reshape(-1, 3)[grid.reshape(nby, nbx)]  # grid is block-row-major
-    finite = np.isfinite(samples).all(axis=2)
-    shown = np.clip(np.where(np.isnan(samples), np.float32(0), samples), 0, 1)
+    finite = np.isfinite(samples.sum(axis=2))
+    shown = _shown(samples)
     return np.nonzero(_blocks_apart(shown, finite, np.float32(threshold)))
 
 
@@ -206,9 +217,9 @@ def error_stats(image: np.ndarray, pixels: np.ndarray, values: np.ndarray,
     """The estimate from the fp64 ``values`` at ``pixels``: the first ``rest`` are the
     rest stratum's sample, the next ``edge_pixels`` the edge stratum's."""
     ours = image.reshape(-1, 3)[pixels]
-    diff = np.abs(display_values(ours) - display_values(values))
-    diff[~np.isfinite(ours).all(axis=1)] = 1.0
-    err = diff.max(axis=1)
+    diff = np.abs(_shown(ours) - _shown(values))  # float32: the difference of two floats
+    diff[~np.isfinite(ours.sum(axis=1))] = 1.0
+    err = _channel_max(diff).astype(np.float64)
     total = image.shape[0] * image.shape[1]
     strata = {
         "edge": _stratum(err[rest : rest + edge_pixels], edge_population),
@@ -219,7 +230,7 @@ def error_stats(image: np.ndarray, pixels: np.ndarray, values: np.ndarray,
         "reference": False,
         "sample": len(pixels),
         "max_diff": float(err.max()) if len(err) else 0.0,
-        "rms_diff": float(np.sqrt(np.mean(diff**2))) if len(err) else 0.0,
+        "rms_diff": float(np.sqrt(np.mean(diff.astype(np.float64) ** 2))) if len(err) else 0.0,
         "bad_share": sum(weights[k] * s["share"] for k, s in strata.items()),
         "bad_share_upper95": min(1.0, sum(weights[k] * s["upper"] for k, s in strata.items())),
         "strata": strata,
