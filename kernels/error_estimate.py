@@ -194,9 +194,11 @@ def upper_bound(bad: int, n: int, confidence: float) -> float:
         return 1.0
     if bad >= n:
         return 1.0
-    from scipy.stats import beta  # scipy.stats takes a while to import: only when needed
+    # the beta quantile, as scipy.stats.beta.ppf computes it, without importing
+    # scipy.stats (1 s here, against 0.4 s for scipy.special): only when needed
+    from scipy.special import betaincinv
 
-    return float(beta.ppf(confidence, bad + 1, n - bad))
+    return float(betaincinv(bad + 1, n - bad, confidence))
 
 
 def _stratum(err: np.ndarray, population: int) -> dict:
