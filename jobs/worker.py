@@ -45,7 +45,6 @@ import uuid
 from sqlalchemy.exc import SQLAlchemyError
 
 from jobs.assets import AssetStore, open_asset_store
-from jobs.error_budget import check_error
 from jobs.heartbeat import LeaseKeeper
 from jobs.housekeeping import sweep_images
 from jobs.images import ImageStore, NotOwned
@@ -54,6 +53,7 @@ from jobs.startup import open_images, open_store
 from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
+from kernels.error_budget import check_error
 from kernels.error_estimate import DEFAULT_ESTIMATE, EstimateSettings
 from kernels.geocache import (
     DEFAULT_DEVICE_BYTES,
@@ -92,7 +92,7 @@ class Worker:
     ``geometry_dir``: this host's prepared-geometry cache (``kernels.geocache``; None:
     none), bounded by ``geometry_cache_bytes``; ``device_geometry_bytes`` bounds the
     shapes the worker's renderer keeps uploaded for repeat jobs.
-    ``error_estimate``: how an fp32 job's error is sampled (``jobs.error_budget``);
+    ``error_estimate``: how an fp32 job's error is sampled (``kernels.error_budget``);
     None: only jobs with an error budget are estimated.
     """
 

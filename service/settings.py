@@ -144,7 +144,7 @@ class Settings(BaseSettings):
         "repeat jobs, least recently used evicted first",
     )
 
-    # --- error estimate (an fp64 re-render of a sample of each fp32 job; jobs/error_budget.py)
+    # --- error estimate (an fp64 re-render of a sample of each fp32 job; kernels/error_budget.py)
     error_estimate: bool = Field(
         True,
         description="estimate each fp32 job's error from an fp64 re-render of a sample of "

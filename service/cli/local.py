@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from service.cli import common
@@ -65,7 +66,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     """Render with a progress bar, write the image: its stats, or an exit status."""
-    from jobs.error_budget import check_error
+    from kernels.error_budget import check_error
     from kernels.image import write_image
     from kernels.render import Renderer, RenderError
 
@@ -76,8 +77,8 @@ def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
             renderer = Renderer(device)
             result = renderer.render(scene, robust=not args.naive, progress=bar.update,
                                      tile_rows=settings.tile_rows)  # fmt: skip
-            if not args.naive:  # the estimate and budget of a worker (jobs/error_budget.py)
-                result = check_error(renderer, scene, result, settings.estimate_settings(),
+            if not args.naive:  # the estimate and budget of a worker (kernels/error_budget.py)
+                result = check_error(renderer, scene, result, _estimate_settings(),
                                      lambda s: renderer.render(s, progress=bar.update,
                                                                tile_rows=settings.tile_rows))  # fmt: skip
     except RenderError as exc:
@@ -98,6 +99,17 @@ def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     except (OSError, ValueError) as exc:
         return fail(EXIT_FAILED, f"cannot write {args.output}: {exc}")
     return stats
+
+
+def _estimate_settings():
+    """A worker's estimate settings (``BRASS_ERROR_ESTIMATE*``) for ``brass render``: the
+    defaults unless a ``BRASS_*`` variable is set, so that only then the settings
+    machinery is loaded."""
+    from kernels.error_estimate import DEFAULT_ESTIMATE
+
+    if not any(name.upper().startswith("BRASS_") for name in os.environ):
+        return DEFAULT_ESTIMATE
+    return common.load_settings().estimate_settings()
 
 
 def cmd_devices(args: argparse.Namespace) -> int:

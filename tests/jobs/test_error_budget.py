@@ -1,4 +1,4 @@
-"""The worker's error estimate and error budget (jobs/error_budget.py), real kernel and store."""
+"""The worker's error estimate and error budget (kernels/error_budget.py), real kernel and store."""
 
 from __future__ import annotations
 

@@ -1,5 +1,8 @@
 """A job's error estimate and error budget, after its render (docs/service.md, "Error estimate").
 
+Used by the worker (``jobs/worker.py``) and by ``brass render``, which imports no
+``jobs`` module.
+
 :func:`check_error` adds ``stats.error``, ``stats.precision`` and
 ``stats.precision_reason`` to a render's stats and, when the scene's
 ``render.max_error`` (which a job's ``?max_error=`` sets) is below the
