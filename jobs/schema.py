@@ -27,6 +27,7 @@ __all__ = [
     "images",
     "jobs",
     "metadata",
+    "program_binaries",
     "workers",
 ]
 
@@ -94,6 +95,11 @@ jobs = sa.Table(
     sa.Column("expired", sa.Boolean, nullable=False, server_default=sa.false()),
     # not claimable before this (a job handed back after a storage fault, backing off).
     sa.Column("not_before", UTCDateTime),
+    # farm controls (jobs.routing): a name, key=value labels, the tags a worker needs
+    # (",a,b," sorted; "" for none).
+    sa.Column("name", sa.String(200)),
+    sa.Column("labels", sa.JSON),
+    sa.Column("requires", sa.String(600), nullable=False, server_default=""),
     sa.CheckConstraint(_status_check, name="ck_jobs_status"),
     sa.UniqueConstraint("id", name="uq_jobs_id"),
     sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),
@@ -138,6 +144,10 @@ workers = sa.Table(
     sa.Column("state", sa.String(16), nullable=False),
     # why the worker is unhealthy (its storage is not writable); None when healthy.
     sa.Column("problem", sa.Text),
+    # its prewarm (jobs.prewarm): {"state", "variants", "seconds"}; None before it starts.
+    sa.Column("prewarm", sa.JSON),
+    # the worker's tags (jobs.routing: ",a,b," sorted; "" for none).
+    sa.Column("tags", sa.String(600), nullable=False, server_default=""),
     sa.CheckConstraint(
         "state IN (" + ", ".join(f"'{s}'" for s in WORKER_STATES) + ")", name="ck_workers_state"
     ),
@@ -183,4 +193,19 @@ asset_chunks = sa.Table(
     ),
     sa.Column("seq", sa.Integer, primary_key=True, autoincrement=False),
     sa.Column("bytes", sa.LargeBinary, nullable=False),
+)
+
+# Compiled OpenCL programs (jobs.binaries), one row per device, driver, source and
+# options (``key`` hashes them); ``sha256`` is checked before a binary is loaded.
+program_binaries = sa.Table(
+    "program_binaries",
+    metadata,
+    sa.Column("key", sa.String(64), primary_key=True),
+    sa.Column("device", sa.String(255), nullable=False),
+    sa.Column("driver", sa.Text, nullable=False),
+    sa.Column("source_sha256", sa.String(64), nullable=False),
+    sa.Column("options", sa.Text, nullable=False),
+    sa.Column("binary", sa.LargeBinary, nullable=False),
+    sa.Column("sha256", sa.String(64), nullable=False),
+    sa.Column("created", UTCDateTime, nullable=False),
 )

@@ -21,6 +21,7 @@ __all__ = [
     "JobList",
     "JobOut",
     "JobStats",
+    "PrewarmOut",
     "ProblemOut",
     "WorkerList",
     "WorkerOut",
@@ -47,6 +48,11 @@ class JobStats(BaseModel):
     bvh_seconds: float | None = Field(None, description="BVH build")
     kernel_seconds: float | None = Field(None, description="the kernel's tiles and the read-back")
     program_built: bool | None = Field(None, description="this render compiled its program")
+    program: Literal["memory", "disk", "store", "built"] | None = Field(
+        None,
+        description="where its program came from: this process, this host's binary, "
+        "the job store's (another host built it), or compiled",
+    )
     rays: int | None = Field(None, description="camera rays: width × height × samples_per_pixel")
     mrays_per_s: float | None = Field(None, description="rays / render_seconds / 10⁶")
     device: str | None = Field(None, description="the OpenCL device")
@@ -66,8 +72,13 @@ class RoutePaths(Protocol):
     def url_path_for(self, name: str, /, **path_params: str) -> str: ...
 
 
+class Waiting(BaseModel):
+    reason: str = Field(description="why no live worker can run the job, and what to start")
+
+
 class JobOut(BaseModel):
-    """A job, as shared/spec/api.md shows it."""
+    """A job, as shared/spec/api.md shows it. The farm controls' fields (``name``,
+    ``labels``, ``requires``, ``waiting``) are sent only when the job has them."""
 
     id: str
     status: JobStatus
@@ -80,12 +91,25 @@ class JobOut(BaseModel):
     error: str | None
     stats: JobStats | None
     links: JobLinks
+    # farm controls (docs/service.md "Farm controls")
+    name: str | None = Field(None, description="the name given at submission")
+    labels: dict[str, str] | None = Field(None, description="the key=value labels")
+    requires: list[str] | None = Field(None, description="tags a worker must carry to run it")
+    waiting: Waiting | None = Field(
+        None, description="a queued job that no live worker can run: why (absent otherwise)"
+    )
 
     @classmethod
-    def from_job(cls, job: Job, paths: RoutePaths) -> JobOut:
+    def from_job(cls, job: Job, paths: RoutePaths, *, waiting: str | None = None) -> JobOut:
         """The job's JSON; its links are the paths of the ``get_job`` and
-        ``get_image`` routes of ``paths`` (the app, or a router that holds them)."""
+        ``get_image`` routes of ``paths`` (the app, or a router that holds them);
+        ``waiting``: why no live worker can run it (:func:`jobs.routing.waiting_reason`)."""
+        farm = {"name": job.name, "labels": job.labels, "requires": list(job.requires)}
+        farm = {k: v for k, v in farm.items() if v}
+        if waiting:
+            farm["waiting"] = Waiting(reason=waiting)
         return cls(
+            **farm,
             id=job.id,
             status=job.status,
             progress=job.progress,
@@ -108,6 +132,14 @@ class JobList(BaseModel):
     next: str | None = Field(description="pass as ?cursor= for the next page; null on the last")
 
 
+class PrewarmOut(BaseModel):
+    """A worker's prewarm of the kernel variants it will likely need (jobs.prewarm)."""
+
+    state: Literal["running", "done", "failed"]
+    variants: int = Field(description="variants ready so far")
+    seconds: float = Field(description="time since the prewarm started")
+
+
 class WorkerOut(BaseModel):
     """A render worker process, as the registry knows it."""
 
@@ -122,8 +154,10 @@ class WorkerOut(BaseModel):
     problem: str | None = Field(description="why it is unhealthy (its storage), if it is")
     current_job: str | None = Field(description="the job it is rendering, if any")
     jobs_done: int = Field(description="jobs it has rendered to success")
+    prewarm: PrewarmOut | None = Field(None, description="none before its prewarm starts")
     started_at: str
     last_heartbeat: str
+    tags: list[str] = Field([], description="it runs only jobs requiring none beyond these")
 
     @classmethod
     def from_record(cls, w: WorkerRecord) -> WorkerOut:

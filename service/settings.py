@@ -25,8 +25,8 @@ from typing import Annotated
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from jobs.housekeeping import JOB_RETENTION_SECONDS, SCENE_RETENTION_SECONDS
-from jobs.images import MAX_CONVERT_PIXELS
+from jobs.defaults import JOB_RETENTION_SECONDS, MAX_CONVERT_PIXELS, SCENE_RETENTION_SECONDS
+from jobs.tags import parse_tags
 from kernels.error_estimate import EstimateSettings
 from kernels.geocache import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.scene import SceneLimits
@@ -106,6 +106,14 @@ class Settings(BaseSettings):
         "default: min(0.25, lease_seconds / 4)",
     )
 
+    # --- farm controls (jobs.routing; docs/service.md "Farm controls")
+    worker_tags: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="tags of the workers `brass worker` / `brass serve` start "
+        "(comma-separated, e.g. fp64,big): they run only jobs requiring none beyond "
+        "these; a worker adds fp64 itself when its device has it",
+    )
+
     # --- images
     image_ttl_seconds: Annotated[float, Field(gt=0)] = Field(
         7 * 24 * 3600.0, description="a finished job's images are deleted this long after it ends"
@@ -129,6 +137,15 @@ class Settings(BaseSettings):
     )
     max_storage_backoff_seconds: Annotated[float, Field(gt=0)] = Field(
         300.0, description="the longest a job waits after storage faults"
+    )
+
+    # --- latency (jobs.prewarm, jobs.binaries)
+    prewarm_variants: Annotated[int, Field(ge=0)] = Field(
+        4, description="kernel variants a starting worker readies in the background (0: none)"
+    )
+    max_program_binary_bytes: Annotated[int, Field(ge=0)] = Field(
+        16 * MiB,
+        description="largest compiled program shared through the job store (0: share none)",
     )
 
     # --- geometry cache (prepared meshes and BVHs kept between jobs; kernels/geocache.py)
@@ -240,7 +257,12 @@ class Settings(BaseSettings):
         16384, description="request line and headers beyond this size are refused (431)"
     )
 
-    @field_validator("allowed_hosts", mode="before")
+    @field_validator("worker_tags", mode="after")
+    @classmethod
+    def _check_tags(cls, value: list[str]) -> list[str]:
+        return list(parse_tags(value, what="worker_tags"))
+
+    @field_validator("allowed_hosts", "worker_tags", mode="before")
     @classmethod
     def _split_hosts(cls, value):
         """``a.example,b.example`` from a person, or a JSON list (worker_environment)."""
@@ -306,10 +328,13 @@ class Settings(BaseSettings):
             "shutdown_grace": self.shutdown_grace_seconds,
             "storage_backoff_seconds": self.storage_backoff_seconds,
             "max_storage_backoff_seconds": self.max_storage_backoff_seconds,
+            "prewarm_variants": self.prewarm_variants,
+            "max_program_binary_bytes": self.max_program_binary_bytes,
             # geometry cache
             "geometry_dir": self.data_dir / "geometry-cache",
             "geometry_cache_bytes": self.geometry_cache_bytes,
             "device_geometry_bytes": self.device_geometry_bytes,
+            "tags": tuple(self.worker_tags),
             # error estimate
             "error_estimate": self.estimate_settings(),
         }
