@@ -68,6 +68,17 @@ function statText(value) {
   return String(value);
 }
 
+// stats.error (docs/service.md, "Error estimate") as the CLI prints it
+function errorText(error) {
+  if (error.unavailable) return `unavailable (${error.unavailable})`;
+  const e = error.reference ? error.fp32 : error;
+  if (!e) return "fp64: the reference itself";
+  const pct = (x) => `${(100 * x).toFixed(2)} %`;
+  return `${pct(e.bad_share)} of pixels beyond 2/255 of fp64 (95 % bound ` +
+    `${pct(e.bad_share_upper95)}), max ${e.max_diff.toFixed(4)}, ${e.sample} pixels sampled` +
+    (error.reference ? "; then rendered in fp64" : "");
+}
+
 function statsTable(job) {
   const rows = [
     ["status", job.status],
@@ -81,7 +92,7 @@ function statsTable(job) {
   if (job.name) rows.splice(0, 0, ["name", job.name]);
   if (labelsOf(job).length) rows.push(["labels", labelsOf(job).join(", ")]);
   for (const [key, value] of Object.entries(job.stats || {})) {
-    rows.push([key, statText(value)]);
+    rows.push([key, key === "error" && value ? errorText(value) : statText(value)]);
   }
   return el(
     "table",

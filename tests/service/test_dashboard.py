@@ -224,6 +224,8 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     assert _js(browser, image) == docs[0]["camera"]["width"]
     kernel = browser.find_element("css selector", "#job-stats tr[data-key='kernel'] td").text
     assert kernel == job["stats"]["kernel"]
+    error = browser.find_element("css selector", "#job-stats tr[data-key='error'] td").text
+    assert "of pixels beyond 2/255 of fp64 (95 % bound" in error  # stats.error, readable
     formats = [
         b.get_attribute("data-format") for b in browser.find_elements("css selector", ".format")
     ]
