@@ -21,7 +21,7 @@ from datetime import datetime
 
 import sqlalchemy as sa
 
-from jobs import routing
+from jobs import routing, tasks
 from jobs.db import Database
 from jobs.leases import end_claim
 from jobs.models import (
@@ -38,6 +38,7 @@ from jobs.models import (
 from jobs.registry import worker_done
 from jobs.rows import JOB_COLUMNS, get_job, job_from_row
 from jobs.schema import jobs as jobs_t
+from jobs.schema import tasks as tasks_t
 
 __all__ = ["JobQueue", "decode_cursor", "encode_cursor"]
 
@@ -135,16 +136,24 @@ class JobQueue:
         name: str | None = None,
         labels: Mapping[str, str] | None = None,
         requires: Iterable[str] = (),
+        tile_pixel_samples: int | None = None,
+        tile_rows: int = 256,
+        tiled: bool = False,
     ) -> tuple[Job, bool]:
         """Queue a job; ``(job, created)``. With an ``idempotency_key`` already used:
         the same ``body_sha256`` returns that job (``created`` False), another one
         raises :class:`IdempotencyConflict`. With ``max_queue``: :class:`QueueFull`
         when that many jobs are queued already (checked after the key). ``name``,
         ``labels`` and ``requires`` (the tags a worker needs) as :mod:`jobs.routing`
-        checks them."""
+        checks them. Its tasks are inserted with it
+        (:func:`jobs.tasks.plan`: one per frame, or tiles of ``tile_rows`` rows for a
+        frame above ``tile_pixel_samples`` or when ``tiled``)."""
         if max_attempts < 1:
             raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
         job_id = uuid.uuid4().hex
+        planned = tasks.plan(
+            scene, tile_pixel_samples=tile_pixel_samples, tile_rows=tile_rows, tiled=tiled
+        )
         row = {
             "id": job_id,
             "status": _Q,
@@ -179,6 +188,7 @@ class JobQueue:
                 ):
                     raise QueueFull(depth, max_queue)
                 conn.execute(jobs_t.insert().values({**row, "created_at": self.db.now(conn)}))
+                conn.execute(tasks_t.insert(), [{"job_id": job_id, **t} for t in planned])
                 self.db.backend.notify_submitted(conn)
                 return get_job(conn, job_id), True
 
@@ -227,15 +237,16 @@ class JobQueue:
         return [job_from_row(r) for r in page], next_cursor
 
     def cancel(self, job_id: str) -> Job:
-        """queued or running -> cancelled (a running job's worker stops at its next
-        tile: its heartbeat and ownership checks fail). Finished jobs raise
-        :class:`InvalidTransition`."""
+        """queued or running -> cancelled, with every task not yet done (a running
+        task's worker stops at its next tile: its heartbeat and ownership checks
+        fail). Finished jobs raise :class:`InvalidTransition`."""
         return self.db.run(lambda retrying: self._cancel(job_id, retrying))
 
     def _cancel(self, job_id: str, retrying: bool) -> Job:
         with self.db.write() as conn:
-            # FOR UPDATE (waiting, not skipping): a worker completing the job at the
-            # same moment either commits first (then this is refused) or waits.
+            # FOR UPDATE (waiting, not skipping), tasks first (the lock order): a
+            # worker completing a task at the same moment commits first or waits.
+            tasks.lock_unfinished(conn, job_id)
             row = conn.execute(
                 sa.select(jobs_t.c.status, jobs_t.c.attempts)
                 .where(jobs_t.c.id == job_id)
@@ -255,9 +266,9 @@ class JobQueue:
                 .where(jobs_t.c.id == job_id)
                 .values(status=JobStatus.CANCELLED.value, finished_at=now, lease_expires_at=None)
             )
-            if row.status == _R:
-                end_claim(conn, job_id, row.attempts, "cancelled", now)
-                worker_done(conn, job_id, row.attempts, succeeded=False)
+            for attempt in tasks.cancel_tasks(conn, job_id, now):
+                end_claim(conn, job_id, attempt, "cancelled", now)
+                worker_done(conn, job_id, attempt, succeeded=False)
             return get_job(conn, job_id)
 
     def set_priority(self, job_id: str, priority: int) -> Job:
@@ -280,9 +291,10 @@ class JobQueue:
         """failed or cancelled -> queued, with a fresh budget of ``max_attempts`` lost
         claims (``attempts`` goes on counting: it is the claims' fencing token). The
         error, stats, times and image key are cleared (such a job has no image; a master
-        left by a fenced-out attempt is an orphan for ``sweep_images``).
-        :class:`InvalidTransition` in any other state. ``frames_only`` (only the failed
-        frames again) raises :class:`NoFrames`: this store's jobs have none yet."""
+        left by a fenced-out attempt is an orphan for ``sweep_images``). Every task is
+        queued again (:func:`jobs.tasks.requeue`); with ``frames_only`` only those that
+        did not succeed, the succeeded frames keeping their images (:class:`NoFrames`
+        for a still job). :class:`InvalidTransition` in any other state."""
         if max_attempts < 1:
             raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
         return self.db.run(
@@ -291,6 +303,11 @@ class JobQueue:
 
     def _retry(self, job_id: str, frames_only: bool, max_attempts: int, retrying: bool) -> Job:
         with self.db.write() as conn:
+            t = tasks_t.c
+            # Lock order: the job's task rows first, then its row (jobs.tasks).
+            frames = conn.execute(
+                sa.select(t.frame).where(t.job_id == job_id).order_by(t.seq).with_for_update()
+            ).scalars().all()  # fmt: skip
             status = _lock_status(conn, job_id)
             if retrying and status == _Q:
                 return get_job(conn, job_id)  # our first try did commit
@@ -298,20 +315,35 @@ class JobQueue:
                 raise InvalidTransition(
                     f"job {job_id} is {status}; only a failed or cancelled job can be retried"
                 )
-            if frames_only:
+            if frames_only and all(f is None for f in frames):
                 raise NoFrames(
                     f"job {job_id} has no frames: retry the whole job (without ?frames=failed)"
                 )
+            if not tasks.requeue(conn, job_id, keep_succeeded=frames_only):
+                raise InvalidTransition(
+                    f"job {job_id} was stored before tasks existed and has none to run again: "
+                    "submit its scene again"
+                )
+            # Each task queued again has a fresh budget of max_attempts lost claims.
             conn.execute(
                 jobs_t.update()
                 .where(jobs_t.c.id == job_id)
-                .values(
-                    max_attempts=jobs_t.c.attempts - jobs_t.c.releases + max_attempts,
-                    **_RETRIED,
-                )
+                .values(max_attempts=max_attempts, **_RETRIED)
             )
             self.db.backend.notify_submitted(conn)
             return get_job(conn, job_id)
+
+    def frames(self, job_id: str) -> list[tasks.FrameInfo]:
+        """The job's frames (a still job: one, ``frame`` None), each with its status,
+        from its tasks (:func:`jobs.tasks.frame_list`). :class:`JobNotFound` if none;
+        a job stored before tasks existed and finished lists nothing."""
+
+        def read(_):
+            with self.db.read() as conn:
+                get_job(conn, job_id)
+                return tasks.frame_list(conn, job_id)
+
+        return self.db.run(read)
 
     def queue_depth(self) -> int:
         return self.db.all(_QUEUED)[0][0]

@@ -121,12 +121,14 @@ GEOMETRY = _params(
 )
 RENDER = GEOMETRY + _params(
     "materials:real4 lights:real4 n_lights:count camera:real4 width:count height:count "
-    "max_depth:count spp_k:count shadows:count image:image"
+    "max_depth:count spp_k:count shadows:count image:image row0:count"
 )
 PRIMARY_HITS = GEOMETRY + _params("camera:real4 width:count height:count ids:ids inst_ids:ids")
 # The pixel-list render (built with PIXEL_LIST): RENDER's inputs, the pixel
 # indices y * width + x, and a compact image of n_pixels RGB rows
-RENDER_PIXELS = RENDER[:-1] + _params("pixels:int n_pixels:count image:image")
+RENDER_PIXELS = tuple(p for p in RENDER if p.name not in ("image", "row0")) + _params(
+    "pixels:int n_pixels:count image:image"
+)
 
 
 def params_header() -> str:

@@ -26,7 +26,7 @@ from jobs.store import JobStore
 from kernels.scene import Scene
 from service import guards
 from service.api.deps import AuthDep
-from service.api.routes import assets, dashboard, farm, health, jobs, metrics, workers
+from service.api.routes import assets, dashboard, farm, frames, health, jobs, metrics, workers
 from service.metrics import RenderTotals
 from service.problems import install_handlers
 from service.schemas import ProblemOut, problem_responses
@@ -195,6 +195,7 @@ def create_app(
     v1 = APIRouter(prefix="/v1", dependencies=[AuthDep])
     v1.include_router(jobs.router)
     v1.include_router(farm.router)
+    v1.include_router(frames.router)
     v1.include_router(workers.router)
     v1.include_router(assets.router)
     v1.include_router(dashboard.stats)

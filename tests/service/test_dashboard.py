@@ -99,7 +99,8 @@ def test_queue_stats_put_each_finished_job_in_its_minute(backend, request, tmp_p
     with JobStore(url, clock=clock) as store:
 
         def submit() -> str:
-            job, _ = store.submit({}, output_format="png", body_sha256="0" * 64, max_attempts=1)
+            scene = {"camera": {"width": 8, "height": 8}}  # what the task plan reads
+            job, _ = store.submit(scene, output_format="png", body_sha256="0" * 64, max_attempts=1)
             return job.id
 
         def at(minute: int, second: int) -> None:
