@@ -57,6 +57,8 @@ from jobs.storage import image_dirs, is_storage_error
 from jobs.storage_health import StorageHealth
 from jobs.store import JobStore
 from kernels.animation import scene_for_frame
+from kernels.error_budget import check_error
+from kernels.error_estimate import DEFAULT_ESTIMATE, EstimateSettings
 from kernels.geocache import (
     DEFAULT_DEVICE_BYTES,
     DEFAULT_HOST_BYTES,
@@ -97,6 +99,8 @@ class Worker:
     shapes the worker's renderer keeps uploaded for repeat jobs.
     ``tags``: it claims only jobs that require no tag beyond these and its device's
     (:mod:`jobs.routing`).
+    ``error_estimate``: how an fp32 job's error is sampled (``kernels.error_budget``);
+    None: only jobs with an error budget are estimated.
     """
 
     def __init__(
@@ -125,6 +129,7 @@ class Worker:
         geometry_cache_bytes: int = DEFAULT_HOST_BYTES,
         device_geometry_bytes: int = DEFAULT_DEVICE_BYTES,
         tags: tuple[str, ...] | str = (),
+        error_estimate: EstimateSettings | None = DEFAULT_ESTIMATE,  # None: off
     ):
         if lease_seconds <= 0:
             raise ValueError("lease_seconds must be > 0")
@@ -164,6 +169,7 @@ class Worker:
         self._own_renderer = renderer is None
         self.geometry = _geometry_cache(geometry_dir, geometry_cache_bytes)
         self.device_geometry_bytes = device_geometry_bytes
+        self.error_estimate = error_estimate
         # Stopping is plain attributes (no locks): request_stop runs in signal handlers.
         self._stop_event = None  # run_forever's ``stop``
         self._stop_requested = False
@@ -266,6 +272,10 @@ class Worker:
                 result = renderer.render(
                     scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows, **band
                 )
+                if not band:  # a band of a tiled job is not estimated (docs/service.md)
+                    result = check_error(renderer, scene, result, self.error_estimate, lambda s:
+                        renderer.render(s, progress=progress, cancelled=cancelled,
+                                        tile_rows=self.tile_rows))  # fmt: skip
             except RenderCancelled:
                 if why == ["stop"] and self.store.release(job.id, attempt):
                     log.info("worker %s: job %s handed back to the queue", self.worker_id, job.id)

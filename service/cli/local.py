@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from service.cli import common
@@ -27,6 +28,7 @@ def _device(args: argparse.Namespace) -> str | None:
 def cmd_render(args: argparse.Namespace) -> int:
     """Render a scene file locally and write the image (whole, or not at all)."""
     from brass.scene import load_scene
+    from kernels.error_estimate import describe
     from kernels.scene import SceneError
 
     fmt = common.output_format(args.output)
@@ -58,11 +60,14 @@ def cmd_render(args: argparse.Namespace) -> int:
         f"kernel {stats['kernel_seconds'] * 1e3:.1f} ms), "
         f"{stats['mrays_per_s']:.1f} Mrays/s on {stats['device']}"
     )
+    if (line := describe(stats)) is not None:
+        print(line)
     return EXIT_OK
 
 
 def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     """Render with a progress bar, write the image: its stats, or an exit status."""
+    from kernels.error_budget import check_error
     from kernels.image import write_image
     from kernels.render import Renderer, RenderError
 
@@ -70,8 +75,13 @@ def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     device = args.device if args.device is not None else device
     try:
         with Progress("render", enabled=not args.quiet) as bar:
-            result = Renderer(device).render(scene, robust=not args.naive, progress=bar.update,
-                                             tile_rows=tile_rows)  # fmt: skip
+            renderer = Renderer(device)
+            result = renderer.render(scene, robust=not args.naive, progress=bar.update,
+                                     tile_rows=tile_rows)  # fmt: skip
+            if not args.naive:  # the estimate and budget of a worker (kernels/error_budget.py)
+                result = check_error(renderer, scene, result, _estimate_settings(),
+                                     lambda s: renderer.render(s, progress=bar.update,
+                                                               tile_rows=tile_rows))  # fmt: skip
     except RenderError as exc:
         return fail(EXIT_FAILED, f"render failed: {exc}")
     except RuntimeError as exc:  # DeviceNotFound
@@ -90,6 +100,17 @@ def _render_and_write(args: argparse.Namespace, scene, fmt: str) -> dict | int:
     except (OSError, ValueError) as exc:
         return fail(EXIT_FAILED, f"cannot write {args.output}: {exc}")
     return stats
+
+
+def _estimate_settings():
+    """A worker's estimate settings (``BRASS_ERROR_ESTIMATE*``) for ``brass render``: the
+    defaults unless a ``BRASS_*`` variable is set, so that only then the settings
+    machinery is loaded."""
+    from kernels.error_estimate import DEFAULT_ESTIMATE
+
+    if not any(name.upper().startswith("BRASS_") for name in os.environ):
+        return DEFAULT_ESTIMATE
+    return common.load_settings().estimate_settings()
 
 
 def cmd_devices(args: argparse.Namespace) -> int:

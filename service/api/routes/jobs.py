@@ -21,6 +21,7 @@ from jobs.models import (
     JobStatus,
     QueueFull,
 )
+from kernels.error_estimate import with_error_options
 from kernels.formats import FORMAT_NAMES, FORMATS, normalize_format
 from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api import farm_params as farm
@@ -99,12 +100,15 @@ def _job_out(request: Request, job: Job) -> JobOut:
     return out
 
 
-def request_fingerprint(body: bytes, *, priority: int, farm: dict | None = None) -> str:
+def request_fingerprint(body: bytes, *, priority: int, farm: dict | None = None,
+                        **options) -> str:  # fmt: skip
     """What an Idempotency-Key is compared on: the body and the query parameters, by
     value (``?priority=05`` is ``?priority=5``; ``farm``: the farm controls' parsed
-    values). With every parameter at its default it is the body's SHA-256 alone, as
-    for jobs stored before parameters counted."""
+    values; ``options``: other parameters, None where at their default). With every
+    parameter at its default it is the body's SHA-256 alone, as for jobs stored before
+    parameters counted."""
     params = {k: v for k, v in {"priority": priority, **(farm or {})}.items() if v}
+    params.update((k, v) for k, v in options.items() if v is not None)
     digest = hashlib.sha256()
     if params:
         digest.update(json.dumps(params, sort_keys=True).encode() + b"\n")
@@ -187,7 +191,7 @@ def _queue(
         raise Problem(
             422,
             "this Idempotency-Key was already used with a different request body or "
-            "query parameters (priority, name, labels, requires)",
+            "query parameters (priority, name, labels, requires, max_error, error_estimate)",
             type="idempotency-key-reused",
             title="Idempotency-Key reused",
         ) from None
@@ -229,7 +233,16 @@ async def submit_job(
     labels: farm.LabelsQuery = None,
     requires: farm.RequiresQuery = None,
     notify_url: NotifyUrl = None,
-):
+    # error estimate (docs/service.md, "Error estimate")
+    max_error: Annotated[
+        float | None,
+        Query(ge=0, le=1, description="share of pixels beyond 2/255 tolerated; over the "
+              "fp32 estimate's 95 % bound the job is rendered in fp64 (overrides render.max_error)"),
+    ] = None,
+    error_estimate: Annotated[
+        bool, Query(description="false: no error estimate for this job (unless it has a budget)")
+    ] = True,
+):  # fmt: skip
     """Submit a scene: it is validated, then queued (202, Location: the job)."""
     if not _is_json(request.headers.get("content-type")):
         raise Problem(
@@ -245,12 +258,15 @@ async def submit_job(
     scene = await run_in_threadpool(_parse, body, settings.scene_limits)
     # A mesh by asset must name a stored one; its size counts against the limits.
     await run_in_threadpool(check_scene_assets, scene, assets, settings.scene_limits)
+    scene = with_error_options(scene, max_error, error_estimate)
+    fingerprint = request_fingerprint(body, priority=priority,
+                                      farm={**farm.fingerprint(job_farm), "tiled": tiled,
+                                            "notify_url": notify_url},
+                                      max_error=max_error,
+                                      error_estimate=None if error_estimate else False)  # fmt: skip
     job, created = await run_in_threadpool(
         _queue, store, settings, scene,
-        request_fingerprint(
-            body, priority=priority,
-            farm={**farm.fingerprint(job_farm), "tiled": tiled, "notify_url": notify_url},
-        ),
+        fingerprint,
         priority, idempotency_key, job_farm, tiled, notify_url,
     )  # fmt: skip
     out = await run_in_threadpool(_job_out, request, job)
