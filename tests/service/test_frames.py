@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import shutil
 import tarfile
 import zipfile
@@ -92,8 +93,12 @@ def test_archive_size_limit_and_a_still_refusing_video(make_api):
     assert api.get(f"/v1/jobs/{still}/image").status_code == 200
 
 
-@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="Debian's ffmpeg is not installed")
 def test_mp4_and_webm_of_the_frames(api):
+    if shutil.which("ffmpeg") is None:
+        # CI installs it (scripts/install-system-deps --video): there it must not skip.
+        if os.environ.get("CI"):
+            pytest.fail("ffmpeg is missing: CI must run scripts/install-system-deps --video")
+        pytest.skip("Debian's ffmpeg is not installed (scripts/install-system-deps --video)")
     job_id = rendered_frames(api)
     mp4 = api.get(f"/v1/jobs/{job_id}/image", params={"format": "mp4"})
     assert mp4.status_code == 200, mp4.text
