@@ -3,6 +3,7 @@ from tests/conftest.py): real read_mesh, pack, BVH, PoCL kernel, Embree, POV-Ray
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import numpy as np
@@ -61,9 +62,13 @@ def test_kernel_and_embree_agree_on_hits(renderer):
     assert row["same_triangle"] > 0.99
 
 
-@pytest.mark.skipif(shutil.which("povray") is None, reason="POV-Ray is not installed")
 @pytest.mark.parametrize("model", [mm.icosphere(2), mm.terrain(9, 5)], ids=lambda m: m.name)
 def test_povray_mesh2_renders(model):
+    if shutil.which("povray") is None:
+        # CI installs it (scripts/install-system-deps --peers): there it must not skip.
+        if os.environ.get("CI"):
+            pytest.fail("povray is missing: CI must run scripts/install-system-deps --peers")
+        pytest.skip("POV-Ray is not installed (scripts/install-system-deps --peers)")
     doc = mm.mesh_doc({}, width=32, height=18)
     data = mm.mesh_files(model, ("ply",))["ply"]
     doc["objects"][0]["asset"] = meshes.asset_id(data)
