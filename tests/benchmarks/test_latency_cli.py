@@ -13,6 +13,9 @@ def test_the_steps_of_a_timed_brass_render_add_up_to_the_process(tmp_path):
     doc["camera"].update(width=64, height=36)
     scene = tmp_path / "seed.json"
     scene.write_text(json.dumps(doc))
+    # The first run compiles bytecode and PoCL's program (a fresh checkout has
+    # neither cached), outside the timed steps; the second is the one checked.
+    brass_phases(scene, tmp_path / "warm.png", tmp_path / "warm.json")
     out = tmp_path / "out.png"
     steps = brass_phases(scene, out, tmp_path / "report.json")
     assert out.exists()
