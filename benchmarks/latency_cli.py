@@ -69,6 +69,17 @@ timed(kernels.render, "build_program", "program")
 timed(kernels.image, "quantize", "quantize")
 timed(kernels.png, "encode_png", "encode")
 timed(kernels.image, "atomic_write", "write")
+import kernels.error_budget
+check_error = kernels.error_budget.check_error
+def timed_estimate(*a, **k):
+    # The estimate's own program (the fp64 pixel-list variant) is its step, not "program".
+    p0, t0 = spent.get("program", 0.0), time.monotonic()
+    try:
+        return check_error(*a, **k)
+    finally:
+        spent["estimate"] = spent.get("estimate", 0.0) + time.monotonic() - t0
+        spent["program"] = p0
+kernels.error_budget.check_error = timed_estimate
 stats = {}
 render = kernels.render.Renderer.render
 def keep_stats(self, *a, **k):
@@ -126,6 +137,7 @@ def brass_phases(scene_path: Path, out: Path, report: Path) -> dict[str, float]:
         "program (PoCL's cache)": spent["program"],
         "pack, BVH": stats["render_seconds"] - stats["kernel_seconds"] - spent["program"],
         "arguments, kernel (first launch in the process), read-back": stats["kernel_seconds"],
+        "error estimate (fp64 sample, its program)": spent.get("estimate", 0.0),
         "quantise": quantize,
         "PNG encode (zlib)": encode,
         "write, fsync, rename": spent["write"] - quantize - encode,
