@@ -147,3 +147,34 @@ def test_migration_makes_one_task_per_unfinished_job(store_url):
     # the running job's worker keeps its claim: its token still holds the task
     assert s.owns(rows[1], 1)
     s.close()
+
+
+def test_retry_of_failed_frames_keeps_the_succeeded_ones(store):
+    job = submit(store, animated(1, 3))
+    a, b = store.claim("a", 10), store.claim("b", 10)
+    assert store.complete(job.id, a.attempt, stats={"rays": 1}, image_key=f"{job.id}-1")
+    assert store.fail(job.id, b.attempt, error="render failed: boom")
+    assert [f.status for f in store.frames(job.id)] == ["succeeded", "failed", "cancelled"]
+    retried = store.retry(job.id, frames_only=True)
+    assert retried.status is JobStatus.QUEUED and retried.error is None
+    frames = store.frames(job.id)
+    assert [(f.status, f.image_key) for f in frames] == [
+        ("succeeded", f"{job.id}-1"), ("queued", None), ("queued", None)
+    ]  # fmt: skip
+    c, d = store.claim("c", 10), store.claim("d", 10)
+    assert (c.task.frame, d.task.frame) == (2, 3)  # frame 1 is not rendered again
+    assert store.claim("e", 10) is None
+    assert store.complete(job.id, c.attempt, stats={"rays": 1}, image_key=f"{job.id}-x")
+    assert store.complete(job.id, d.attempt, stats={"rays": 1}, image_key=f"{job.id}-y")
+    done = store.get(job.id)
+    assert done.status is JobStatus.SUCCEEDED and done.stats["rays"] == 3
+
+
+def test_a_whole_retry_renders_every_frame_again(store):
+    job = submit(store, animated(1, 2))
+    a, b = store.claim("a", 10), store.claim("b", 10)
+    assert store.complete(job.id, a.attempt, stats={}, image_key=f"{job.id}-1")
+    assert store.fail(job.id, b.attempt, error="render failed: boom")
+    store.retry(job.id)
+    assert [(f.status, f.image_key) for f in store.frames(job.id)] == [("queued", None)] * 2
+    assert [store.claim("c", 10).task.frame, store.claim("d", 10).task.frame] == [1, 2]
