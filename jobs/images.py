@@ -371,9 +371,13 @@ class DatabaseImageStore:
     conversions cached under ``<data_dir>/image-cache`` on this host. ``put`` raises
     :class:`NotOwned` for a stale attempt. ``store``: a JobStore or its Database."""
 
-    def __init__(self, store, data_dir: str | os.PathLike):
+    def __init__(self, store, data_dir: str | os.PathLike, *, cache_puts: bool = True):
         self.db = _database(store)
         self.cache = FileImageStore(Path(data_dir) / "image-cache")
+        # Only a host whose API reads this data directory (``brass serve``'s own
+        # workers) gains from caching what ``put`` stores; elsewhere it would only fill
+        # a render host's disk with copies no one there fetches.
+        self.cache_puts = cache_puts
 
     def put(self, job_id: str, attempt: int, image, metadata: dict, *, formats: tuple = ()) -> str:
         """Store the float master of ``job_id``'s ``attempt`` once, as EXR, if that
@@ -383,7 +387,7 @@ class DatabaseImageStore:
         from kernels.image import encode_image
 
         key = image_key(job_id, attempt)
-        extra = _extra_formats(formats)
+        extra = _extra_formats(formats) if self.cache_puts else ()
         # Encoded on the encoder thread meanwhile; a copy cached for a key that is then
         # not stored (NotOwned) is dropped by prune_cache.
         pending = [_in_background(self.cache.cache_format, key, image, metadata, f) for f in extra]
@@ -516,11 +520,11 @@ class DatabaseImageStore:
         return pruned
 
 
-def open_image_store(store, data_dir: str | os.PathLike) -> ImageStore:
+def open_image_store(store, data_dir: str | os.PathLike, *, cache_puts: bool = True) -> ImageStore:
     """The image store that goes with ``store`` (a JobStore or its Database): files
-    under ``data_dir`` for SQLite, the database (with a cache under ``data_dir``) for
-    PostgreSQL."""
+    under ``data_dir`` for SQLite, the database (with a cache under ``data_dir``, and
+    with ``cache_puts`` the images ``put`` stores cached there too) for PostgreSQL."""
     db = _database(store)
     if db.backend.name == "postgresql":
-        return DatabaseImageStore(db, data_dir)
+        return DatabaseImageStore(db, data_dir, cache_puts=cache_puts)
     return FileImageStore(data_dir)

@@ -20,12 +20,14 @@ __all__ = ["open_images", "open_store"]
 log = logging.getLogger("brass.worker")
 
 
-def open_images(store: JobStore, data_dir: str, stop=None) -> ImageStore | None:
+def open_images(
+    store: JobStore, data_dir: str, stop=None, *, cache_puts: bool = True
+) -> ImageStore | None:
     """``open_image_store``, waiting (no job claimed) while the data directory cannot
     be written (a volume not mounted yet, a file in the way): a storage fault is the
     host's, so the worker waits instead of exiting. None if ``stop`` was set."""
     return _keep_trying(
-        "the image store", lambda: open_image_store(store, data_dir), OSError, stop,
+        "the image store", lambda: open_image_store(store, data_dir, cache_puts=cache_puts), OSError, stop,
         first=1.0, cap=30.0,
     )  # fmt: skip
 

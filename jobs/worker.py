@@ -355,18 +355,20 @@ def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
     """The body of a worker process (``brass worker``; ``brass serve --workers N``
     starts it with multiprocessing's spawn). ``kw`` go to :class:`Worker`, except
     ``stop`` (an event, e.g. ``multiprocessing.Event``) which goes to
-    :meth:`Worker.run_forever`."""
+    :meth:`Worker.run_forever`, and ``cache_puts`` (see
+    :class:`jobs.images.DatabaseImageStore`)."""
     if not logging.getLogger().handlers:
         logging.basicConfig(
             level=os.environ.get("BRASS_LOG_LEVEL", "INFO"),
             format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
         )
     stop = kw.pop("stop", None)
+    cache_puts = kw.pop("cache_puts", True)
     store = open_store(database_url, stop)
     if store is None:
         return
     try:
-        images = open_images(store, data_dir, stop)
+        images = open_images(store, data_dir, stop, cache_puts=cache_puts)
         if images is not None:
             kw.setdefault("assets", open_asset_store(store, data_dir))
             Worker(store, images, **kw).run_forever(stop)

@@ -111,7 +111,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
         _exit_with_parent(args.parent_pid)
     from jobs.worker import run_worker_process
 
-    run_worker_process(settings.database, settings.data_dir, **settings.worker_options())
+    # A worker of brass serve (--parent-pid) shares its API's data directory: only
+    # there is a PostgreSQL image worth caching on this host as it is stored.
+    run_worker_process(settings.database, settings.data_dir, **settings.worker_options(),
+                       cache_puts=bool(args.parent_pid))  # fmt: skip
     return EXIT_OK
 
 

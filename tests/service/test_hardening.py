@@ -306,7 +306,7 @@ def test_every_declared_query_parameter_is_accepted(api):
     values |= {"state": "active", "priority": "1"}
     values |= {"name": "n", "labels": "a=1", "requires": "fp64", "label": "a=1", "frames": "failed"}
     values |= {"created_after": "2026-01-01T00:00:00Z", "created_before": "2026-01-01T00:00:00Z"}
-    values |= {"tiled": "false", "archive": "zip"}
+    values |= {"tiled": "false", "archive": "zip", "max_error": "0.001", "error_estimate": "true"}
     values |= {"notify_url": "https://93.184.215.14/x"}
     for path, method, op in _operations(doc):
         if "text/event-stream" in op["responses"].get("200", {}).get("content", {}):
