@@ -19,6 +19,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
+from selenium.common.exceptions import StaleElementReferenceException
 
 from tests.service.conftest import JSON, example, heavy_scene, wait_job
 from tests.service.test_docs_pages import _blocked, _started, browser  # noqa: F401
@@ -256,10 +257,17 @@ def test_priority_cancel_and_retry_on_a_queued_jobs_page(browser, server, long_d
     try:
         browser.get(f"{server.url}/#/jobs/{queued}")
         _wait(browser, lambda d: d.find_elements("css selector", "#job[data-status='queued']"))
-        field = browser.find_element("id", "priority-input")
-        field.clear()
-        field.send_keys("7")
-        browser.find_element("id", "set-priority").click()
+        # A live event (the running job's progress) may redraw the page between
+        # finding the field and typing: then find it again and type again.
+        for _ in range(20):
+            try:
+                field = browser.find_element("id", "priority-input")
+                field.clear()
+                field.send_keys("7")
+                browser.find_element("id", "set-priority").click()
+                break
+            except StaleElementReferenceException:
+                time.sleep(0.1)
         if has_patch:
             _wait(browser, lambda d: http.get(f"/v1/jobs/{queued}").json()["priority"] == 7)
         else:
