@@ -237,6 +237,13 @@ class Job:
         atomic_write(path, response.content, durable=False)
         return Path(path)
 
+    def preview(self, frame: int | None = None) -> bytes:
+        """A PNG (RGBA, at most 512 pixels a side) of the frame rendering now, or of
+        ``frame``: its finished rows so far, the rest transparent."""
+        url = f"{self.info.links.self}/preview"  # api.md's links are self and image only
+        params = {"frame": frame} if frame is not None else None
+        return self.client._request("GET", url, params=params).content
+
     def _image_response(self, format: str | None) -> httpx.Response:
         params = {"format": format} if format else None
         return self.client._request("GET", self.info.links.image, params=params)

@@ -7,6 +7,8 @@ meanwhile). :class:`LeaseKeeper` is a daemon thread per claimed job that, every
 
 * writes a heartbeat (progress, and the lease extended by ``lease_seconds``) when
   the progress changed since the last write, or a third of the lease has passed;
+  a new live preview (:attr:`LeaseKeeper.preview`, :mod:`jobs.preview`) goes with
+  it once ``preview_seconds`` have passed since the last one written;
 * otherwise reads whether the attempt still owns the job (a cheap read).
 
 A refused heartbeat or a failed ownership check (the job was cancelled, or taken up
@@ -49,6 +51,7 @@ class LeaseKeeper:
         lease_seconds: float,
         check_seconds: float,
         on_write: Callable[[float], None] | None = None,
+        preview_seconds: float = 1.0,
     ):
         if check_seconds <= 0 or check_seconds > lease_seconds / 3:
             raise ValueError(
@@ -62,6 +65,8 @@ class LeaseKeeper:
         self.check_seconds = float(check_seconds)
         self.on_write = on_write
         self.progress = 0.0  # set by the render thread; a float store is atomic
+        self.preview: bytes | None = None  # likewise: the newest preview blob
+        self.preview_seconds = float(preview_seconds)
         self.lost = threading.Event()
         self.writes = 0  # heartbeats the store accepted
         self._stop = threading.Event()
@@ -83,11 +88,13 @@ class LeaseKeeper:
             self._thread.join()
 
     def _run(self) -> None:
-        last_write = time.monotonic()  # the claim itself set the lease
-        written = self.progress
+        last_write = last_preview = time.monotonic()  # the claim itself set the lease
+        written, shown = self.progress, None
         while not self._stop.wait(self.check_seconds):
             now = time.monotonic()
-            progress = self.progress
+            progress, preview = self.progress, self.preview
+            if preview is shown or now - last_preview < self.preview_seconds:
+                preview = None
             try:
                 if progress != written or now - last_write >= self.lease_seconds / 3:
                     owned = self.store.heartbeat(
@@ -95,9 +102,12 @@ class LeaseKeeper:
                         self.attempt,
                         progress=progress,
                         lease_seconds=self.lease_seconds,
+                        preview=preview,
                     )
                     if owned:
                         last_write, written = now, progress
+                        if preview is not None:
+                            last_preview, shown = now, preview
                         self.writes += 1
                         if self.on_write is not None:
                             self.on_write(now)

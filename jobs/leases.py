@@ -143,10 +143,11 @@ class Leases:
         return row is not None
 
     def heartbeat(
-        self, job_id: str, attempt: int, *, progress: float, lease_seconds: float
+        self, job_id: str, attempt: int, *, progress: float, lease_seconds: float, preview=None
     ) -> bool:
-        """Record the task's progress (and the job's, aggregated) and extend its lease
-        and its worker's, counted from when the write lock is held. False when the
+        """Record the task's progress (and the job's, aggregated) and its live
+        ``preview`` (:mod:`jobs.preview`; None keeps the stored one) and extend its
+        lease and its worker's, counted from when the write lock is held. False when the
         attempt no longer holds the task (cancelled, or taken up again): the worker
         must stop. Not retried."""
         with self.db.write() as conn:
@@ -157,7 +158,7 @@ class Leases:
                 return False
             tasks.lock_job(conn, job_id)  # the lock order: the task, then the job
             now = self.db.now(conn)
-            if not tasks.heartbeat(conn, job_id, attempt, progress, now, lease_seconds):
+            if not tasks.heartbeat(conn, job_id, attempt, progress, now, lease_seconds, preview):
                 return False
             conn.execute(
                 workers_t.update()
@@ -226,10 +227,15 @@ class Leases:
             emit_status(conn, job_id)
         return True
 
-    def complete(self, job_id: str, attempt: int, *, stats: dict, image_key: str) -> bool:
-        """The claim's task -> succeeded with its image, if ``attempt`` still holds it
-        (and the job, once every frame is done)."""
+    def complete(
+        self, job_id: str, attempt: int, *, stats: dict, image_key: str, preview=None
+    ) -> bool:
+        """The claim's task -> succeeded with its image (and its whole ``preview``,
+        unless None), if ``attempt`` still holds it (and the job, once every frame is
+        done)."""
         values = {"progress": 1.0, "stats": stats, "image_key": image_key, "error": None}
+        if preview is not None:
+            values["preview"] = preview
         return self.finish(job_id, attempt, "succeeded", values)
 
     def fail(self, job_id: str, attempt: int, *, error: str) -> bool:

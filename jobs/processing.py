@@ -1,11 +1,12 @@
 """What a worker does with one claim (:class:`TaskProcessing`, a part of
 :class:`jobs.worker.Worker`): resolve the task's scene (the job's, one frame of it),
-render it (a whole image or a tile's rows) with the lease kept alive, estimate its
-error, store the image and complete the task; or fail it, defer it on a storage
+render it (a whole image or a tile's rows) with the lease kept alive and a live
+preview kept up (:mod:`jobs.preview`), estimate its error, store the image and
+complete the task; or fail it, defer it on a storage
 fault, hand it back on shutdown, or write nothing once the claim is no longer ours.
 
 The attributes it uses are the worker's: ``store``, ``images``, ``assets``,
-``geometry``, ``limits``, ``lease_seconds``, ``heartbeat_seconds``, ``tile_rows``,
+``geometry``, ``limits``, ``lease_seconds``, ``heartbeat_seconds``, ``preview_seconds``, ``tile_rows``,
 ``error_estimate``, ``worker_id``, ``_storage``, ``_last_beat``, and its methods
 ``_interrupt_now`` and ``_reset_renderer``.
 """
@@ -21,6 +22,7 @@ from jobs.assemble import assemble_frame
 from jobs.heartbeat import LeaseKeeper
 from jobs.images import NotOwned
 from jobs.models import Claim
+from jobs.preview import LivePreview
 from jobs.storage import image_dirs, is_storage_error
 from kernels.animation import scene_for_frame
 from kernels.error_budget import check_error
@@ -56,8 +58,12 @@ class TaskProcessing:
             return
         keeper = self._keeper(claim)
         why: list[str] = []
+        band = {} if task is None or task.rows is None else {"rows": task.rows}
+        live = LivePreview(scene.camera.width, scene.camera.height, task and task.rows,
+                           delay=self.preview_seconds, always=bool(band))  # fmt: skip
 
         def progress(fraction: float) -> None:
+            keeper.preview = live.blob
             keeper.progress = fraction
 
         def cancelled() -> bool:
@@ -71,10 +77,8 @@ class TaskProcessing:
 
         with keeper:
             try:
-                band = {} if task is None or task.rows is None else {"rows": task.rows}
-                result = renderer.render(
-                    scene, progress=progress, cancelled=cancelled, tile_rows=self.tile_rows, **band
-                )
+                result = renderer.render(scene, progress=progress, cancelled=cancelled,
+                                         tile_rows=self.tile_rows, on_rows=live.on_rows, **band)  # fmt: skip
                 if not band:  # a band of a tiled job is not estimated (docs/service.md)
                     result = check_error(renderer, scene, result, self.error_estimate, lambda s:
                         renderer.render(s, progress=progress, cancelled=cancelled,
@@ -99,7 +103,7 @@ class TaskProcessing:
             if keeper.lost.is_set():  # lost during the last tile: write nothing
                 log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
                 return
-            stored = self._store_result(claim, result)
+            stored = self._store_result(claim, result, preview=live.final(result.image))
         if stored and task is not None and task.rows is not None:
             self._assemble_if_last(claim)
 
@@ -118,6 +122,7 @@ class TaskProcessing:
             lease_seconds=self.lease_seconds,
             check_seconds=min(self.heartbeat_seconds, self.lease_seconds / 3),
             on_write=self._heard,
+            preview_seconds=self.preview_seconds,
         )
 
     def _assemble_if_last(self, tile: Claim) -> None:
@@ -155,10 +160,11 @@ class TaskProcessing:
         """A heartbeat refreshed our registry row (called from the lease thread)."""
         self._last_beat = monotonic_time
 
-    def _store_result(self, claim: Claim, result) -> bool:
+    def _store_result(self, claim: Claim, result, *, preview: bytes | None = None) -> bool:
         """Store the image (the master and, but for a tile, the job's format, durable)
-        and then complete the task; a storage fault defers it instead.
-        ``store_seconds`` joins the stats. True once completed."""
+        and then complete the task (with its whole live ``preview``, if any); a storage
+        fault defers it instead. ``store_seconds`` joins the stats. True once
+        completed."""
         job, attempt = claim.job, claim.attempt
         metadata = {
             **(claim.task.metadata() if claim.task is not None else {}),
@@ -188,7 +194,7 @@ class TaskProcessing:
             self._fail(claim, f"cannot store the image: {type(exc).__name__}: {exc}")
             return False
         stats = {**result.stats, "store_seconds": time.perf_counter() - t0}
-        if self.store.complete(job.id, attempt, stats=stats, image_key=key):
+        if self.store.complete(job.id, attempt, stats=stats, image_key=key, preview=preview):
             log.info(
                 "worker %s: job %s %s succeeded in %.3f s",
                 self.worker_id,

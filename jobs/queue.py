@@ -351,6 +351,18 @@ class JobQueue:
 
         return self.db.run(read)
 
+    def previews(self, job_id: str, frame: int | None) -> list:
+        """The preview blobs (:mod:`jobs.preview`; None where none yet) of the render
+        tasks of ``frame`` (None: a still's), top to bottom. :class:`JobNotFound` if
+        no such job."""
+
+        def read(_):
+            with self.db.read() as conn:
+                get_job(conn, job_id)
+                return tasks.frame_previews(conn, job_id, frame)
+
+        return self.db.run(read)
+
     def queue_depth(self) -> int:
         return self.db.all(_QUEUED)[0][0]
 

@@ -237,6 +237,9 @@ tasks = sa.Table(
     sa.Column("image_key", sa.String(128)),
     sa.Column("stats", sa.JSON),
     sa.Column("error", sa.Text),
+    # the live preview of the rows finished so far (jobs.preview), written with
+    # heartbeats; None until the render has run for preview_seconds
+    sa.Column("preview", sa.LargeBinary),
     sa.CheckConstraint(
         "status IN (" + ", ".join(f"'{s}'" for s in TASK_STATUSES) + ")", name="ck_tasks_status"
     ),

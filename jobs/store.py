@@ -114,6 +114,7 @@ class JobStore:
     list = _forward("queue", JobQueue, "list")
     cancel = _forward("queue", JobQueue, "cancel")
     frames = _forward("queue", JobQueue, "frames")
+    previews = _forward("queue", JobQueue, "previews")
     queue_depth = _forward("queue", JobQueue, "queue_depth")
     counts = _forward("queue", JobQueue, "counts")
     set_priority = _forward("queue", JobQueue, "set_priority")  # farm controls

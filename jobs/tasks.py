@@ -42,6 +42,7 @@ __all__ = [
     "Task",
     "claim_task",
     "frame_list",
+    "frame_previews",
     "owned",
     "plan",
     "settle",
@@ -84,6 +85,10 @@ class Task:
         if self.rows is not None:
             out["brass:rows"] = f"{self.y0}-{self.y1}"
         return out
+
+
+# Every column but the preview blob, which only GET /v1/jobs/{id}/preview reads.
+_ROW = [c for c in tasks_t.c if c.name != "preview"]
 
 
 def _task(row) -> Task:
@@ -134,7 +139,7 @@ def owned(job_id: str, attempt: int):
 
 def task_of(conn: Connection, job_id: str, attempt: int) -> Task | None:
     """The task claim ``(job_id, attempt)`` holds, if it still runs."""
-    row = conn.execute(sa.select(tasks_t).where(owned(job_id, attempt))).first()
+    row = conn.execute(sa.select(*_ROW).where(owned(job_id, attempt))).first()
     return None if row is None else _task(row)
 
 
@@ -205,21 +210,22 @@ def start(conn: Connection, seq: int, job_id: str, worker_id: str, now, lease_se
     return attempt
 
 
-def heartbeat(conn, job_id: str, attempt: int, progress: float, now, lease_seconds) -> bool:
-    """Record a running task's progress and extend its lease, and the job's
-    aggregate progress; False if ``attempt`` no longer holds it. The caller holds
-    the task's lock, then the job's."""
+def heartbeat(
+    conn, job_id: str, attempt: int, progress: float, now, lease_seconds, preview=None
+) -> bool:
+    """Record a running task's progress (and ``preview``, unless None) and extend its
+    lease, and the job's aggregate progress; False if ``attempt`` no longer holds it.
+    The caller holds the task's lock, then the job's."""
     locked = conn.execute(
         sa.select(tasks_t.c.seq).where(owned(job_id, attempt)).with_for_update()
     ).first()
     if locked is None:
         return False
     lease = now + timedelta(seconds=lease_seconds)
-    conn.execute(
-        tasks_t.update()
-        .where(tasks_t.c.seq == locked.seq)
-        .values(progress=min(max(float(progress), 0.0), 1.0), lease_expires_at=lease)
-    )
+    values = {"progress": min(max(float(progress), 0.0), 1.0), "lease_expires_at": lease}
+    if preview is not None:
+        values["preview"] = preview
+    conn.execute(tasks_t.update().where(tasks_t.c.seq == locked.seq).values(**values))
     conn.execute(
         jobs_t.update()
         .where(jobs_t.c.id == job_id)
@@ -232,12 +238,12 @@ def finish(conn, job_id: str, attempt: int, status: str, now, **values) -> Task 
     """End the running task of claim ``(job_id, attempt)`` as ``status`` (queued for
     a release or a deferral) with ``values``; the task as it was, or None if the
     attempt no longer holds it. The caller then calls :func:`settle`."""
-    row = conn.execute(sa.select(tasks_t).where(owned(job_id, attempt)).with_for_update()).first()
+    row = conn.execute(sa.select(*_ROW).where(owned(job_id, attempt)).with_for_update()).first()
     if row is None:
         return None
     done = {"finished_at": now} if status in (_S, _F) else {"started_at": None}
     if status == _Q:
-        values = {"worker_id": None, "progress": 0.0, **values}
+        values = {"worker_id": None, "progress": 0.0, "preview": None, **values}
     conn.execute(
         tasks_t.update()
         .where(tasks_t.c.seq == row.seq)
@@ -325,6 +331,7 @@ def requeue(conn: Connection, job_id: str, *, keep_succeeded: bool) -> int:
         "claims": 0, "releases": 0, "worker_id": None, "progress": 0.0,
         "lease_expires_at": None, "not_before": None, "started_at": None,
         "finished_at": None, "image_key": None, "stats": None, "error": None,
+        "preview": None,
     }  # fmt: skip
     status = sa.case((t.kind == "assemble", _W), else_=_Q)
     count = conn.execute(tasks_t.update().where(*where).values(status=status, **fresh)).rowcount
@@ -441,11 +448,19 @@ def frame_list(conn: Connection, job_id: str) -> list[FrameInfo]:
     succeeded when assembled, failed or cancelled as its first such tile, running
     while any of its tasks runs or is done."""
     t = tasks_t.c
-    rows = conn.execute(sa.select(tasks_t).where(t.job_id == job_id).order_by(t.n)).all()
+    rows = conn.execute(sa.select(*_ROW).where(t.job_id == job_id).order_by(t.n)).all()
     by_frame: dict = {}
     for r in rows:
         by_frame.setdefault(r.frame, []).append(r)
     return [_frame_info(frame, parts) for frame, parts in by_frame.items()]
+
+
+def frame_previews(conn: Connection, job_id: str, frame: int | None) -> list:
+    """The ``preview`` column of the render tasks of ``frame``, top to bottom."""
+    t = tasks_t.c
+    same = t.frame.is_(None) if frame is None else t.frame == frame
+    stmt = sa.select(t.preview).where(t.job_id == job_id, same, t.kind == "render")
+    return list(conn.execute(stmt.order_by(t.n)).scalars())
 
 
 def _frame_info(frame, parts) -> FrameInfo:

@@ -76,6 +76,8 @@ class Worker(TaskProcessing):
     ``heartbeat_seconds``: how often the lease thread looks at the job while it
     renders (default ``min(0.25, lease_seconds / 4)``): a heartbeat write when the
     progress changed or a third of the lease passed, else a cheap ownership read.
+    ``preview_seconds``: a render running this long starts a live preview, written
+    with a heartbeat at most this often (:mod:`jobs.preview`; a tile's at once).
     ``storage_backoff_seconds``: after a storage fault the job waits this long,
     doubling with each fault up to ``max_storage_backoff_seconds``; the worker probes
     its storage as often (:class:`jobs.storage_health.StorageHealth`).
@@ -106,6 +108,7 @@ class Worker(TaskProcessing):
         tile_rows: int | None = None,
         limits: SceneLimits | None = None,
         heartbeat_seconds: float | None = None,
+        preview_seconds: float = 1.0,
         shutdown_grace: float = 10.0,
         image_ttl_seconds: float | None = None,
         sweep_seconds: float = 60.0,
@@ -141,6 +144,7 @@ class Worker(TaskProcessing):
         self.heartbeat_seconds = (
             min(0.25, self.lease_seconds / 4) if heartbeat_seconds is None else heartbeat_seconds
         )
+        self.preview_seconds = float(preview_seconds)  # jobs.preview
         self.shutdown_grace = float(shutdown_grace)
         self.image_ttl_seconds = image_ttl_seconds
         self.sweep_seconds = sweep_seconds

@@ -1,4 +1,5 @@
-"""8-bit RGB PNG files from the standard library's zlib: no image library imported.
+"""8-bit RGB (or RGBA) PNG files from the standard library's zlib: no image library
+imported.
 
 :mod:`kernels.image` writes PNG through here (``brass render`` to PNG then loads no
 OpenImageIO, whose import and encoder took longer than this whole module's work;
@@ -71,15 +72,19 @@ def _text_chunk(key: str, value: str) -> bytes:
 
 
 def encode_png(pixels: np.ndarray, metadata: dict[str, str] | None = None) -> bytes:
-    """The bytes of a PNG file of ``pixels`` (uint8, shape (H, W, 3), H and W ≥ 1)
-    with one text chunk per ``metadata`` entry."""
-    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] != 3:
-        raise ValueError(f"png: pixels must be uint8 (H, W, 3), got {pixels.dtype} {pixels.shape}")
-    height, width, _ = pixels.shape
-    rows = np.empty((height, 1 + 3 * width), dtype=np.uint8)
+    """The bytes of a PNG file of ``pixels`` (uint8, shape (H, W, 3) for RGB or
+    (H, W, 4) for RGBA with straight alpha, H and W ≥ 1) with one text chunk per
+    ``metadata`` entry."""
+    if pixels.dtype != np.uint8 or pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
+        raise ValueError(
+            f"png: pixels must be uint8 (H, W, 3) or (H, W, 4), got {pixels.dtype} {pixels.shape}"
+        )
+    height, width, channels = pixels.shape
+    rows = np.empty((height, 1 + channels * width), dtype=np.uint8)
     rows[:, 0] = 0  # filter type 0 (none) on every row
-    rows[:, 1:] = pixels.reshape(height, 3 * width)
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # 8-bit RGB
+    rows[:, 1:] = pixels.reshape(height, channels * width)
+    colour = 2 if channels == 3 else 6  # 8-bit RGB, or RGBA
+    header = struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0)
     parts = [
         _SIGNATURE,
         _chunk(b"IHDR", header),

@@ -257,6 +257,7 @@ class Renderer:
         cancelled=None,
         tile_rows: int | None = None,
         rows: tuple[int, int] | None = None,
+        on_rows=None,
         robust: bool = True,
         features: Features | None = None,
         extra_options: tuple[str, ...] = (),
@@ -264,6 +265,9 @@ class Renderer:
         """Render ``scene``; see docs/interfaces.md for the contract. ``rows=(y0, y1)``
         renders only those rows (an image of ``y1 - y0`` rows, bit-identical to the
         same rows of the whole image; ``y0`` a multiple of 16, the tallest block).
+        ``on_rows(pixels, done)`` is called after each band, before ``progress``, with
+        the ``done`` rows finished so far (float32, a view valid only during the
+        call): what a live preview shows (:mod:`jobs.preview`).
 
         ``robust``, ``features`` and ``extra_options`` select other variants
         for the benchmarks and the accuracy suite; the defaults are the
@@ -288,6 +292,8 @@ class Renderer:
             # NOTE: the kernel does not own its arguments: keep them alive until it ran
             args = abi.kernel_args(abi.RENDER, values, self._buffer)
             kernel.set_args(*args)
+            if on_rows is not None:
+                progress = self._reporting(out, image, on_rows, progress)
             self._run_tiles(kernel, cam.width, (y0, y1), feats.block, tile_rows,
                             settings.samples_per_pixel, progress, cancelled)  # fmt: skip
             # Map once so the host view is coherent (a no-op copy on PoCL's CPU device)
@@ -307,6 +313,24 @@ class Renderer:
             stats["rays"] = cam.width * (y1 - y0) * settings.samples_per_pixel
             stats["mrays_per_s"] = stats["rays"] / max(t_end - t_start, 1e-9) / 1e6
         return RenderResult(image, stats)
+
+    def _reporting(self, out, image: np.ndarray, on_rows, progress):
+        """The progress callback that first hands the finished rows to ``on_rows``,
+        read through a map of ``out`` (coherent on any device; no copy on a CPU)."""
+        height = image.shape[0]
+
+        def report(fraction: float) -> None:
+            done = min(height, round(fraction * height))
+            mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0,
+                                              image.shape, image.dtype)  # fmt: skip
+            try:
+                on_rows(mapped[:done], done)
+            finally:
+                mapped.base.release()
+            if progress is not None:
+                progress(fraction)
+
+        return report
 
     def _stats(self, scene: Scene, feats: Features, dev: DeviceScene, built: bool,
                extra_options, t_start: float, t_built: float, t_end: float) -> dict:  # fmt: skip

@@ -35,6 +35,7 @@ from service.api.routes import (
     health,
     jobs,
     metrics,
+    preview,
     workers,
 )  # fmt: skip
 from service.metrics import RenderTotals
@@ -209,6 +210,7 @@ def create_app(
     v1.include_router(jobs.router)
     v1.include_router(farm.router)
     v1.include_router(frames.router)
+    v1.include_router(preview.router)
     v1.include_router(workers.router)
     v1.include_router(assets.router)
     v1.include_router(dashboard.stats)

@@ -105,6 +105,12 @@ class Settings(BaseSettings):
         description="at most one lease-extending write per this many seconds; "
         "default: min(0.25, lease_seconds / 4)",
     )
+    preview_seconds: Annotated[float, Field(ge=0)] = Field(
+        1.0,
+        description="a render running this long starts a live preview (GET "
+        "/v1/jobs/{id}/preview), written with heartbeats at most this often; a tile's "
+        "always",
+    )
 
     # --- farm controls (jobs.routing; docs/service.md "Farm controls")
     worker_tags: Annotated[list[str], NoDecode] = Field(
@@ -407,6 +413,7 @@ class Settings(BaseSettings):
             "poll_seconds": self.poll_seconds,
             "idle_poll_seconds": self.idle_poll_seconds,
             "heartbeat_seconds": self.heartbeat_seconds,
+            "preview_seconds": self.preview_seconds,
             "limits": self.scene_limits,
             "tile_rows": self.tile_rows,
             "shutdown_grace": self.shutdown_grace_seconds,

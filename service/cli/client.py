@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -111,6 +112,18 @@ def _wait_and_save(client, job, args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _save_preview(job, output: str | None) -> int:
+    """Write the job's live preview (a PNG) to ``output`` or <job id>-preview.png."""
+    from kernels.files import atomic_write
+
+    if output is None and not re.fullmatch(r"[0-9a-f]{32}", job.id):
+        return fail(EXIT_USAGE, f"job id {job.id!r} is not usable as a file name: give -o")
+    path = output or f"{job.id}-preview.png"
+    atomic_write(path, job.preview(), durable=False)
+    print(path)
+    return EXIT_OK
+
+
 def _save(job, output: str | None) -> None:
     out = job.save(output, output_format(output) if output else None)
     stats = job.stats
@@ -165,12 +178,17 @@ def _read_scene(path: str) -> bytes:
 
 def cmd_get(args: argparse.Namespace) -> int:
     """Show a job; with --wait or -o, wait for it to finish and save its image
-    (to -o, else to <job id>.<ext> in the scene's output format)."""
+    (to -o, else to <job id>.<ext> in the scene's output format); with --preview,
+    save the live preview now."""
     if args.output:
-        output_format(args.output)
+        fmt = output_format(args.output)
+        if args.preview and fmt != "png":
+            return fail(EXIT_USAGE, f"--preview: the preview is a PNG; -o {args.output} is {fmt}")
 
     def action(client, args):
         job = client.job(args.job)
+        if args.preview:
+            return _save_preview(job, args.output)
         if args.wait or args.output:
             return _wait_and_save(client, job, args)
         _print_job(job, args.json)
@@ -322,6 +340,12 @@ def register(subparsers) -> None:
             _add_wait_options(p, "the job to finish")
         if func is cmd_retry:
             p.add_argument("--failed-frames", action="store_true", help="only its failed frames")
+        if func is cmd_get:
+            p.add_argument(
+                "--preview", action="store_true",
+                help="save the live preview (PNG) of the frame rendering now to -o "
+                "(default <job id>-preview.png), without waiting",
+            )  # fmt: skip
         p.set_defaults(func=func)
 
     p = subparsers.add_parser(

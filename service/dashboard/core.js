@@ -144,3 +144,44 @@ export function progressBar(value) {
     el("span", { class: "pct", text: `${Math.round((value ?? 0) * 100)}%` }),
   );
 }
+
+// --- redrawing a page without taking a field from the user
+
+// Put ``fresh`` (nodes) in place of ``parent``'s children. Where the focused element
+// (the field someone is typing in) is inside, it and its ancestors are kept and
+// updated in place rather than replaced, so the focus, the caret and the typed text
+// stay; every other node is replaced. The kept nodes keep their own listeners: a
+// control's handler reads the fields it needs by id, not from its closure.
+export function redraw(parent, ...fresh) {
+  const active = document.activeElement;
+  if (!active || active === document.body || !parent.contains(active)) {
+    parent.replaceChildren(...fresh);
+    return;
+  }
+  patchChildren(parent, fresh, active);
+}
+
+function patchChildren(parent, fresh, active) {
+  const old = [...parent.childNodes];
+  fresh.forEach((node, i) => {
+    if (i >= old.length) parent.append(node);
+    else if (old[i].contains(active) && sameKind(old[i], node)) patchNode(old[i], node, active);
+    else old[i].replaceWith(node);
+  });
+  for (const extra of old.slice(fresh.length)) extra.remove();
+}
+
+function sameKind(a, b) {
+  return a.nodeName === b.nodeName && (a.id || "") === (b.id || "");
+}
+
+function patchNode(old, fresh, active) {
+  for (const { name } of [...old.attributes]) {
+    if (!fresh.hasAttribute(name)) old.removeAttribute(name);
+  }
+  for (const { name, value } of [...fresh.attributes]) {
+    if (old === active && name === "value") continue; // what the user typed wins
+    if (old.getAttribute(name) !== value) old.setAttribute(name, value);
+  }
+  if (old !== active) patchChildren(old, [...fresh.childNodes], active);
+}

@@ -1,11 +1,16 @@
 // Brass dashboard: one job's page (image, formats, stats, frames, the actions).
 
 import {
-  FINISHED, Unauthorized, api, blobURL, el, failure, getJSON, hooks, labelsOf, progressBar, route, say, seconds, view, when,
+  FINISHED, Unauthorized, api, blobURL, el, failure, getJSON, hooks, labelsOf, progressBar, redraw, route, say,
+  seconds, view, when,
 } from "./core.js";
 
 const FORMATS = ["png", "exr", "tiff", "jpg"];
+const PREVIEW_MS = 1000; // the live preview's refresh while a job renders
 let framesMissing = false; // the server has no GET /v1/jobs/{id}/frames
+// The newest live preview: its blob URL is kept (and shown at once on a redraw)
+// until a newer one replaces it.
+const live = { job: null, url: null, rows: "", frame: null, busy: false, ticking: null };
 
 // --- one job's page
 
@@ -26,9 +31,7 @@ async function act(label, path, options) {
 
 function jobActions(job) {
   const open = !FINISHED.has(job.status);
-  const typing = document.activeElement && document.activeElement.id === "priority-input";
-  const value = typing ? document.activeElement.value : String(job.priority);
-  const priority = el("input", { id: "priority-input", type: "number", step: "1", value });
+  const priority = el("input", { id: "priority-input", type: "number", step: "1", value: String(job.priority) });
   return el(
     "div",
     { class: "actions" },
@@ -53,7 +56,8 @@ function jobActions(job) {
       disabled: !open,
       text: "Set priority",
       onclick: () => {
-        const n = Number.parseInt(priority.value, 10);
+        // by id: a redraw keeps the field being typed in, not this closure's copy
+        const n = Number.parseInt(document.getElementById("priority-input").value, 10);
         if (Number.isNaN(n)) return say("Priority: type a whole number", true);
         act("Priority", job.links.self, { method: "PATCH", body: { priority: n } });
       },
@@ -135,15 +139,67 @@ async function preview(job) {
     );
   } else if (job.status === "running" || job.status === "queued") {
     box.append(el("p", { class: "rendering", text: `${job.status}: ${Math.round(job.progress * 100)}% of its tiles done` }));
-    if (job.links.preview) {
-      try {
-        box.append(el("img", { id: "job-preview", alt: "partial image", src: await blobURL(job.links.preview) }));
-      } catch (_) {
-        // no partial image yet
-      }
-    }
+    const shown = live.job === job.id ? live.url : null;
+    box.append(
+      el("img", { id: "job-preview", alt: "the image so far", src: shown }),
+      el("p", { id: "preview-rows", class: "hint", text: shown ? rowsText() : "waiting for the first tile" }),
+    );
   }
   return box;
+}
+
+// --- the live preview: the finished tiles of the frame rendering now
+
+function rowsText() {
+  const [done, total] = live.rows.split("/").map(Number);
+  const frame = live.frame === null ? "" : `frame ${live.frame}: `;
+  if (!total) return `${frame}waiting for the first tile`;
+  return `${frame}${done} of ${total} preview rows rendered`;
+}
+
+async function fetchPreview(job) {
+  if (live.busy) return;
+  live.busy = true;
+  try {
+    const r = await api(`${job.links.self}/preview`); // api.md's links: self and image
+    if (!r.ok) return;
+    const url = URL.createObjectURL(await r.blob());
+    const old = live.url;
+    Object.assign(live, {
+      job: job.id, url, rows: r.headers.get("Brass-Preview-Rows") || "", frame: r.headers.get("Brass-Preview-Frame"),
+    });
+    const img = document.getElementById("job-preview");
+    if (img) img.src = url;
+    const note = document.getElementById("preview-rows");
+    if (note) note.textContent = rowsText();
+    if (old) URL.revokeObjectURL(old);
+  } catch (_) {
+    // the next tick tries again (a 401 has asked for the token already)
+  } finally {
+    live.busy = false;
+  }
+}
+
+// Refresh the preview every PREVIEW_MS while this job's page is open and the job
+// renders; a finished job shows its image instead.
+function keepPreviewing(job) {
+  if (FINISHED.has(job.status)) {
+    if (live.ticking === job.id) live.ticking = null;
+    if (live.job === job.id && live.url) URL.revokeObjectURL(live.url);
+    if (live.job === job.id) Object.assign(live, { job: null, url: null });
+    return;
+  }
+  if (live.ticking === job.id) return;
+  live.ticking = job.id;
+  const tick = async () => {
+    if (route().id !== job.id || live.ticking !== job.id) {
+      if (live.ticking === job.id) live.ticking = null;
+      return;
+    }
+    await fetchPreview(job);
+    setTimeout(tick, PREVIEW_MS);
+  };
+  tick();
 }
 
 async function framesTable(job) {
@@ -186,7 +242,8 @@ export async function showJob(id) {
   }
   const [image, frames] = await Promise.all([preview(job), framesTable(job)]);
   if (route().id !== id) return;
-  view.replaceChildren(
+  redraw(
+    view,
     el(
       "section",
       { id: "job", "data-job-id": job.id, "data-status": job.status },
@@ -198,4 +255,5 @@ export async function showJob(id) {
       frames ? el("div", {}, el("h3", { text: "Frames" }), frames) : null,
     ),
   );
+  keepPreviewing(job);
 }

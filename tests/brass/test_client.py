@@ -3,6 +3,7 @@ process, a SQLite file): every call of the API, its typed results and errors."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -102,6 +103,37 @@ def test_cancel_a_running_job_and_retry_it(client, heavy_doc):
         with pytest.raises(brass.Unsupported, match="does not support retry"):
             job.retry()
         assert job.refresh().status == "cancelled"
+
+
+def test_a_running_jobs_preview_through_the_client_and_the_cli(client, server, heavy_doc, tmp_path):
+    """The preview the dashboard shows, as bytes from ``Job.preview`` and as a file
+    from ``brass get --preview``: an RGBA PNG of the frame, rows filling in."""
+    from tests.service.test_cli_render import brass as run_brass
+    from tests.service.test_preview import rgba
+
+    job = client.submit(heavy_doc)
+    try:
+        deadline = time.monotonic() + 60
+        first = rgba(job.preview(), tmp_path)
+        while not first[..., 3].any() and time.monotonic() < deadline:
+            time.sleep(0.2)  # the worker starts a preview after preview_seconds
+            first = rgba(job.preview(), tmp_path)
+        cam = heavy_doc["camera"]
+        assert first.shape[:2] == (cam["height"], cam["width"])  # ≤ 512: shown 1:1
+        out = tmp_path / "live.png"
+        res = run_brass("get", job.id, "--preview", "-o", str(out), "--server", server.url)
+        assert res.returncode == 0 and res.stdout.strip() == str(out), res.stderr
+        later = rgba(out.read_bytes(), tmp_path)
+        assert later.shape == first.shape
+        # rows only ever fill in, top to bottom, on one worker
+        assert first[..., 3].any() and (later[..., 3] >= first[..., 3]).all()
+        bad = run_brass(
+            "get", job.id, "--preview", "-o", str(tmp_path / "x.exr"), "--server", server.url
+        )
+        assert bad.returncode == 2 and "the preview is a PNG" in bad.stderr
+    finally:
+        with contextlib.suppress(brass.Conflict):  # it may have finished meanwhile
+            job.cancel()
 
 
 @pytest.mark.slow

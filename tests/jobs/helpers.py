@@ -94,7 +94,7 @@ class TileCounter:
         self.tiles: list[float] = []
         self.fail_with = list(fail_with or [])
 
-    def render(self, scene, *, progress=None, cancelled=None, tile_rows=None):
+    def render(self, scene, *, progress=None, cancelled=None, tile_rows=None, **options):
         if self.fail_with:
             raise self.fail_with.pop(0)
 
@@ -103,7 +103,9 @@ class TileCounter:
             if progress is not None:
                 progress(fraction)
 
-        return self.inner.render(scene, progress=on_tile, cancelled=cancelled, tile_rows=tile_rows)
+        return self.inner.render(
+            scene, progress=on_tile, cancelled=cancelled, tile_rows=tile_rows, **options
+        )
 
     def render_pixels(self, scene, pixels):
         return self.inner.render_pixels(scene, pixels)

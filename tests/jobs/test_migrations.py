@@ -17,7 +17,7 @@ def test_migrations_match_the_schema(store):
     with store.engine.connect() as conn:
         ctx = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(ctx, metadata) == []
-        assert ctx.get_current_revision() == "0008"
+        assert ctx.get_current_revision() == "0009"
 
 
 def test_sqlite_pragmas(store):
@@ -64,4 +64,4 @@ def test_processes_starting_together_migrate_a_new_database_once(store_url):
         p.join(60)
     assert [p.exitcode for p in procs] == [0, 0, 0, 0]
     with JobStore(store_url, migrate=False) as s, s.engine.connect() as conn:
-        assert conn.exec_driver_sql("SELECT version_num FROM alembic_version").all() == [("0008",)]
+        assert conn.exec_driver_sql("SELECT version_num FROM alembic_version").all() == [("0009",)]

@@ -41,8 +41,29 @@ def test_a_nul_in_a_value_is_refused():
         encode_png(_pixels(), {"k": "a\0b"})
 
 
-def test_only_uint8_rgb_is_accepted():
+def test_rgba_pixels_read_back_exactly_with_their_alpha(tmp_path):
+    import OpenImageIO as oiio
+
+    rgba = np.random.default_rng(8).integers(0, 256, size=(6, 9, 4), dtype=np.uint8)
+    path = tmp_path / "a.png"
+    path.write_bytes(encode_png(rgba))
+    inp = oiio.ImageInput.open(str(path))
+    try:
+        assert inp.spec().nchannels == 4
+        back = inp.read_image(0, 0, 0, 4, "uint8")
+    finally:
+        inp.close()
+    # OpenImageIO premultiplies PNG's straight alpha on read: colours compare exactly
+    # where the pixel is opaque, the alpha everywhere
+    assert np.array_equal(back[..., 3], rgba[..., 3])
+    opaque = rgba[..., 3] == 255
+    assert np.array_equal(back[opaque], rgba[opaque])
+
+
+def test_only_uint8_rgb_or_rgba_is_accepted():
     with pytest.raises(ValueError, match="uint8"):
         encode_png(np.zeros((2, 2, 3), np.float32))
     with pytest.raises(ValueError, match="uint8"):
         encode_png(np.zeros((2, 2), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        encode_png(np.zeros((2, 2, 2), np.uint8))

@@ -46,3 +46,21 @@ def test_a_cancel_between_automatic_tiles_stops_the_render(renderer, scene):
     with pytest.raises(RenderCancelled, match="cancelled after"):
         renderer.render(scene, cancelled=cancelled)
     assert len(asked) == 1
+
+
+def test_on_rows_sees_each_band_as_it_finishes_and_the_final_rows(renderer):
+    """``on_rows`` (the live preview's feed) gets the rows done after every band, and
+    those rows are already the final image's, bit for bit."""
+    scene = parse_scene(heavy_scene(48, 40, 1))
+    seen: list[tuple[int, np.ndarray]] = []
+    result = renderer.render(
+        scene, tile_rows=16, on_rows=lambda pixels, done: seen.append((done, pixels.copy()))
+    )
+    assert [done for done, _ in seen] == [16, 32, 40]
+    for done, pixels in seen:
+        assert pixels.shape == (done, 48, 3)
+        assert np.array_equal(pixels, result.image[:done])
+    band = renderer.render(
+        scene, tile_rows=16, rows=(16, 40), on_rows=lambda p, d: seen.append((d, p.copy()))
+    )
+    assert [d for d, _ in seen[3:]] == [16, 24] and np.array_equal(seen[-1][1], band.image)

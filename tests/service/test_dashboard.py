@@ -1,8 +1,9 @@
 """The dashboard at ``/``: its files come from the package under a strict policy,
 the queue panel's numbers come from the job store, and in Debian's headless chromium
 against a real ``brass serve`` (uvicorn, a worker process, SQLite) the page shows
-submitted jobs finish with their thumbnails, cancels a job, lists the worker, and
-asks for the token once without ever putting it in a URL.
+submitted jobs finish with their thumbnails, a running job's live preview, cancels a
+job, keeps a field being typed in through live redraws, lists the worker, and asks
+for the token once without ever putting it in a URL.
 
 ``BRASS_SCREENSHOTS=docs/img`` keeps the browser tests' screenshots there.
 """
@@ -293,6 +294,62 @@ def test_priority_cancel_and_retry_on_a_queued_jobs_page(browser, server, long_d
     blocked, errors = _blocked(browser)
     missing = [e for e in errors if "/retry - " in e or f"/v1/jobs/{queued} - " in e]
     assert not blocked and len(missing) == (not has_patch) + (not has_retry), errors
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_rendering_jobs_page_shows_the_rows_so_far_and_leaves_a_typed_field_alone(
+    browser,  # noqa: F811
+    server,
+    long_doc,
+    tmp_path,
+):
+    """The live preview fills in band by band while the job renders (the worker
+    writes it with its heartbeats); the page redraws on every progress event, and
+    the priority being typed keeps its focus and its text through those redraws."""
+    http = server.client()
+    running = _submit(http, long_doc)
+    rows = "return document.getElementById('preview-rows')?.textContent || ''"
+    preview = """const i = document.getElementById('job-preview');
+        return i && i.complete && i.src.startsWith('blob:') ? i.naturalWidth : 0"""
+    try:
+        browser.get(f"{server.url}/#/jobs/{running}")
+        _wait(browser, lambda d: d.find_elements("css selector", "#job[data-status='running']"))
+
+        def partly(d) -> bool:
+            done, total = (_js(d, rows).split(": ")[-1].split(" preview rows")[0].split(" of ")
+                           + ["0", "0"])[:2]  # fmt: skip
+            return _js(d, preview) > 0 and 0 < int(done or 0) < int(total or 0)
+
+        _wait(browser, partly)
+        width = long_doc["camera"]["width"]
+        assert _js(browser, preview) == -(
+            -width // -(-max(width, long_doc["camera"]["height"]) // 512)
+        )
+        _shot(browser, "dashboard-preview", tmp_path)
+        # Type a priority and leave it unsent while the page redraws around it.
+        # Until it has the focus, a redraw may replace the field between finding it
+        # and clicking it: then find it again.
+        for _ in range(20):
+            try:
+                field = browser.find_element("id", "priority-input")
+                field.click()
+                break
+            except StaleElementReferenceException:
+                time.sleep(0.1)
+        field.send_keys("\b\b\b12")
+        bar = "return document.querySelector('#job progress').value"
+        before = _js(browser, bar)
+        _wait(browser, lambda d: _js(d, bar) != before)  # redrawn by a progress event
+        _wait(browser, lambda d: _js(d, bar) != before and _js(d, rows) != "")
+        typed = "return [document.activeElement.id, document.activeElement.value]"
+        assert _js(browser, typed) == ["priority-input", "12"]
+        assert browser.find_element("id", "priority-input") == field  # the same element
+        browser.find_element("id", "set-priority").click()
+        _wait(browser, lambda d: http.get(f"/v1/jobs/{running}").json()["priority"] == 12)
+    finally:
+        http.delete(f"/v1/jobs/{running}")
+    _no_errors(browser)
 
 
 @pytest.mark.slow

@@ -216,6 +216,12 @@ def test_tagged_worker_priority_and_retry_through_the_cli(tmp_path):
     server = launch(tmp_path / "data", workers=1, args=("--worker-tags", "big"))
     url = ("--server", server.url)
     try:
+        # /healthz answers before the worker process has registered: wait for it, so
+        # the reason below is about tags, not about no worker at all
+        deadline = time.monotonic() + 60
+        while not server.client().get("/v1/workers", params={"state": "active"}).json()["workers"]:
+            assert time.monotonic() < deadline, server.output()[-3000:]
+            time.sleep(0.1)
         # nothing live carries gpu: --wait --timeout gives up naming why
         res = brass("submit", str(scene_path), "--requires", "gpu", "--wait", "--timeout", "3",
                     "--name", "needs a gpu", "--label", "shot=a", *url)  # fmt: skip

@@ -307,7 +307,7 @@ def test_every_declared_query_parameter_is_accepted(api):
     values |= {"name": "n", "labels": "a=1", "requires": "fp64", "label": "a=1", "frames": "failed"}
     values |= {"created_after": "2026-01-01T00:00:00Z", "created_before": "2026-01-01T00:00:00Z"}
     values |= {"tiled": "false", "archive": "zip", "max_error": "0.001", "error_estimate": "true"}
-    values |= {"notify_url": "https://93.184.215.14/x"}
+    values |= {"notify_url": "https://93.184.215.14/x", "frame": "1"}
     for path, method, op in _operations(doc):
         if "text/event-stream" in op["responses"].get("200", {}).get("content", {}):
             continue  # an endless stream (no query parameters): tests/service/test_events_api.py
@@ -328,7 +328,7 @@ def test_openapi_asks_for_a_token_only_when_the_server_has_one(make_api):
             assert "securitySchemes" not in doc.get("components", {})
         else:
             v1 = {f"{m} {p}" for p, m, op in ops if p.startswith("/v1/")}
-            assert secured == v1 == with_401 and len(v1) == 16
+            assert secured == v1 == with_401 and len(v1) == 17
             assert doc["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
         assert all("422" in op["responses"] for _, _, op in ops)  # unknown parameters
 

@@ -143,9 +143,16 @@ def test_frame_operations_validate(make_api):
     checker.check(api.get(f"/v1/jobs/{job_id}/image"), 200)
     checker.check(api.get(f"/v1/jobs/{job_id}/image", params={"archive": "tar"}), 200)
     checker.check(api.get(f"/v1/jobs/{job_id}/image", params={"format": "mp4"}), 501)
+    checker.check(api.get(f"/v1/jobs/{job_id}/preview", params={"frame": 2}), 200)
+    checker.check(api.get(f"/v1/jobs/{job_id}/preview", params={"frame": 9}), 404)
+    checker.check(api.get(f"/v1/jobs/{job_id}/preview", params={"frame": "x"}), 422)
+    checker.check(api.get(f"/v1/jobs/{'0' * 32}/preview"), 404)
     queued = submit(api).json()["id"]
     checker.check(api.get(f"/v1/jobs/{queued}/frames"), 200)
     checker.check(api.get(f"/v1/jobs/{queued}/frames/1/image"), 404)
+    checker.check(api.get(f"/v1/jobs/{queued}/preview"), 200)
+    assert api.app.state.store.drop_scenes(0) >= 1  # an old succeeded job keeps no scene
+    checker.check(api.get(f"/v1/jobs/{job_id}/preview"), 409)
 
 
 def test_workers_health_metrics_validate(api, checker):
@@ -217,6 +224,7 @@ def test_every_operation_is_exercised(make_api):
         ("get", "/v1/jobs/{job_id}/image"),
         ("get", "/v1/jobs/{job_id}/frames"),
         ("get", "/v1/jobs/{job_id}/frames/{frame}/image"),
+        ("get", "/v1/jobs/{job_id}/preview"),
         ("get", "/v1/workers"),
         ("get", "/v1/stats/queue"),
         ("get", "/v1/jobs/{job_id}/events"),  # tests/service/test_events_api.py

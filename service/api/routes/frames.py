@@ -35,7 +35,7 @@ from service.api.deps import ImagesDep, SettingsDep, StoreDep
 from service.problems import Problem, scrub_paths
 from service.schemas import FrameLinks, FrameList, FrameOut, problem_responses
 
-__all__ = ["ARCHIVES", "VIDEOS", "frames_answer", "router"]
+__all__ = ["ARCHIVES", "VIDEOS", "JobId", "frames_answer", "load_frames", "router"]
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -51,7 +51,8 @@ FrameNumber = Annotated[
 ]
 
 
-def _frames(store, job_id: str):
+def load_frames(store, job_id: str):
+    """The job and its frames; 404 if there is no such job."""
     try:
         return store.get(job_id), store.frames(job_id)
     except JobNotFound:
@@ -87,7 +88,7 @@ def _out(paths, job_id: str, f) -> FrameOut:
 )
 def list_frames(request: Request, job_id: JobId, store: StoreDep):
     """The job's frames in order, each with its status (a still job: one, frame null)."""
-    _, frames = _frames(store, job_id)
+    _, frames = load_frames(store, job_id)
     return FrameList(job=job_id, frames=[_out(request.app, job_id, f) for f in frames])
 
 
@@ -151,7 +152,7 @@ def get_frame_image(
     ] = None,  # fmt: skip
 ):
     """One frame's image, by its number (409 until that frame has succeeded)."""
-    job, frames = _frames(store, job_id)
+    job, frames = load_frames(store, job_id)
     found = next((f for f in frames if f.frame == frame), None)
     if found is None:
         numbers = [f.frame for f in frames if f.frame is not None]
