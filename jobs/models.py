@@ -98,6 +98,8 @@ class Job:
     labels: dict[str, str] = field(default_factory=dict)
     requires: tuple[str, ...] = ()
     """The tags a worker must carry to run the job."""
+    frames_total: int = 0  # a many-frame job's frames (0: a still)
+    frames_done: int = 0  # and how many have succeeded
 
     @property
     def finished(self) -> bool:

@@ -171,6 +171,7 @@ class JobQueue:
             "expired": False,
             **routing.job_columns(name, labels, requires),
             "notify_url": notify_url,  # checked by the caller (jobs.webhooks.check_url)
+            "frames_total": len(tasks.frame_numbers(scene)),
         }
 
         def insert(retrying: bool) -> tuple[Job, bool]:
@@ -333,7 +334,11 @@ class JobQueue:
             conn.execute(
                 jobs_t.update()
                 .where(jobs_t.c.id == job_id)
-                .values(max_attempts=max_attempts, **_RETRIED)
+                .values(
+                    max_attempts=max_attempts,
+                    frames_done=tasks.frames_done(conn, job_id),
+                    **_RETRIED,
+                )
             )
             self.db.backend.notify_submitted(conn)
             emit_status(conn, job_id)

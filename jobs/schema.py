@@ -105,6 +105,9 @@ jobs = sa.Table(
     sa.Column("requires", sa.String(600), nullable=False, server_default=""),
     # events: where the terminal status is POSTed (jobs.webhooks), checked at submit.
     sa.Column("notify_url", sa.String(2048)),
+    # a many-frame job's frames, and those succeeded (jobs.tasks.settle); 0 for a still
+    sa.Column("frames_total", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("frames_done", sa.Integer, nullable=False, server_default="0"),
     sa.CheckConstraint(_status_check, name="ck_jobs_status"),
     sa.UniqueConstraint("id", name="uq_jobs_id"),
     sa.UniqueConstraint("idempotency_key", name="uq_jobs_idempotency_key"),

@@ -43,6 +43,7 @@ __all__ = [
     "claim_task",
     "frame_list",
     "frame_previews",
+    "frames_done",
     "owned",
     "plan",
     "settle",
@@ -375,6 +376,16 @@ def _progress(conn: Connection, job_id: str) -> float:
     return min(1.0, float(total) / count) if count else 0.0
 
 
+def frames_done(conn: Connection, job_id: str) -> int:
+    """How many of a many-frame job's frames have succeeded (0 for a still)."""
+    t = tasks_t.c
+    final = sa.or_(t.kind == "assemble", t.y0.is_(None))
+    stmt = sa.select(sa.func.count()).where(
+        t.job_id == job_id, t.frame.is_not(None), t.status == _S, final
+    )
+    return conn.execute(stmt).scalar_one()
+
+
 def settle(conn: Connection, job_id: str, now: datetime, **job_values) -> str:
     """Rewrite the job row from its tasks (with the job row locked), plus
     ``job_values``; the job's new status. Succeeded once every frame's final task
@@ -383,19 +394,20 @@ def settle(conn: Connection, job_id: str, now: datetime, **job_values) -> str:
     t = tasks_t.c
     final = sa.or_(t.kind == "assemble", sa.and_(t.kind == "render", t.y0.is_(None)))
     rows = conn.execute(
-        sa.select(t.status, t.image_key, t.stats, t.error, final.label("final"))
+        sa.select(t.status, t.frame, t.image_key, t.stats, t.error, final.label("final"))
         .where(t.job_id == job_id)
         .order_by(t.n)
     ).all()
     statuses = {r.status for r in rows}
     finals = [r for r in rows if r.final]
-    values: dict = {}
+    done = sum(1 for r in finals if r.status == _S and r.frame is not None)
+    values: dict = {"frames_done": done}
     if _F in statuses:
         error = next(r.error for r in rows if r.status == _F)
-        values = {"status": _F, "finished_at": now, "error": error, "lease_expires_at": None}
+        values |= {"status": _F, "finished_at": now, "error": error, "lease_expires_at": None}
     elif finals and all(r.status == _S for r in finals):
         single = finals[0] if len(finals) == 1 else None
-        values = {
+        values |= {
             "status": _S,
             "finished_at": now,
             "progress": 1.0,
@@ -405,9 +417,9 @@ def settle(conn: Connection, job_id: str, now: datetime, **job_values) -> str:
             "stats": single.stats if single else total_stats([r.stats for r in finals]),
         }
     elif statuses & {_R, _S}:
-        values = {"status": _R, "progress": _progress(conn, job_id)}
+        values |= {"status": _R, "progress": _progress(conn, job_id)}
     else:
-        values = {"status": _Q, "started_at": None, "worker_id": None, "progress": 0.0}
+        values |= {"status": _Q, "started_at": None, "worker_id": None, "progress": 0.0}
         values["lease_expires_at"] = None
     values.update(job_values)
     conn.execute(jobs_t.update().where(jobs_t.c.id == job_id).values(**values))

@@ -78,9 +78,15 @@ class Waiting(BaseModel):
     reason: str = Field(description="why no live worker can run the job, and what to start")
 
 
+class FrameCount(BaseModel):
+    done: int = Field(ge=0, description="frames that have succeeded")
+    total: int = Field(ge=1, description="the job's frames")
+
+
 class JobOut(BaseModel):
     """A job, as shared/spec/api.md shows it. The farm controls' fields (``name``,
-    ``labels``, ``requires``, ``waiting``) are sent only when the job has them."""
+    ``labels``, ``requires``, ``waiting``) and a many-frame job's ``frames`` are sent
+    only when the job has them."""
 
     id: str
     status: JobStatus
@@ -100,6 +106,9 @@ class JobOut(BaseModel):
     waiting: Waiting | None = Field(
         None, description="a queued job that no live worker can run: why (absent otherwise)"
     )
+    frames: FrameCount | None = Field(
+        None, description="a many-frame job's frames done and in all (absent for a still)"
+    )
 
     @classmethod
     def from_job(cls, job: Job, paths: RoutePaths, *, waiting: str | None = None) -> JobOut:
@@ -110,6 +119,8 @@ class JobOut(BaseModel):
         farm = {k: v for k, v in farm.items() if v}
         if waiting:
             farm["waiting"] = Waiting(reason=waiting)
+        if job.frames_total:
+            farm["frames"] = FrameCount(done=job.frames_done, total=job.frames_total)
         return cls(
             **farm,
             id=job.id,

@@ -6,6 +6,8 @@ import {
 } from "./core.js";
 
 const FORMATS = ["png", "exr", "tiff", "jpg"];
+// A many-frame job's image is every frame: an archive of one format, or a video.
+const SEQUENCES = [["png", "zip"], ["exr", "zip"], ["mp4", "mp4"], ["webm", "webm"]];
 const PREVIEW_MS = 1000; // the live preview's refresh while a job renders
 let framesMissing = false; // the server has no GET /v1/jobs/{id}/frames
 // The newest live preview: its blob URL is kept (and shown at once on a redraw)
@@ -105,10 +107,10 @@ function statsTable(job) {
   );
 }
 
-async function download(job, format) {
+async function download(job, format, extension = format) {
   try {
     const url = await blobURL(`${job.links.image}?format=${format}`);
-    const a = el("a", { href: url, download: `${job.id}.${format}` });
+    const a = el("a", { href: url, download: `${job.id}.${extension}` });
     document.body.append(a);
     a.click();
     a.remove();
@@ -126,15 +128,21 @@ async function preview(job) {
     if (keep && keep.dataset.job === job.id) return keep.parentNode;
     img.dataset.job = job.id;
     try {
-      img.src = await blobURL(`${job.links.image}?format=png`);
+      // a many-frame job shows its last frame, scaled (its image is an archive)
+      img.src = await blobURL(job.frames ? `${job.links.self}/preview` : `${job.links.image}?format=png`);
     } catch (error) {
       if (error instanceof Unauthorized) throw error;
       return el("div", { id: "preview" }, el("p", { class: "error", text: `No image: ${error.message}` }));
     }
     box.append(img);
+    const choices = job.frames ? SEQUENCES : FORMATS.map((f) => [f, f]);
     box.append(
-      el("div", { class: "formats" }, "Download: ", FORMATS.map((f) =>
-        el("button", { type: "button", class: "format", "data-format": f, text: f.toUpperCase(), onclick: () => download(job, f) }),
+      el("div", { class: "formats" }, "Download: ", choices.map(([f, ext]) =>
+        el("button", {
+          type: "button", class: "format", "data-format": f,
+          text: job.frames && ext === "zip" ? `${f.toUpperCase()} frames (zip)` : f.toUpperCase(),
+          onclick: () => download(job, f, ext),
+        }),
       )),
     );
   } else if (job.status === "running" || job.status === "queued") {

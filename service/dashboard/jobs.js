@@ -20,7 +20,8 @@ function thumbnail(job) {
     return img;
   }
   thumbs.set(job.id, undefined);
-  blobURL(`${job.links.image}?format=png`)
+  // a many-frame job's image is an archive: its preview (the last frame, scaled) instead
+  blobURL(job.frames ? `${job.links.self}/preview` : `${job.links.image}?format=png`)
     .then((url) => {
       thumbs.set(job.id, url);
       for (const node of document.querySelectorAll(`img[data-thumb="${job.id}"]`)) node.src = url;

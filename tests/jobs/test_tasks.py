@@ -151,12 +151,15 @@ def test_migration_makes_one_task_per_unfinished_job(store_url):
 
 def test_retry_of_failed_frames_keeps_the_succeeded_ones(store):
     job = submit(store, animated(1, 3))
+    assert (job.frames_done, job.frames_total) == (0, 3)  # the job JSON's "frames"
     a, b = store.claim("a", 10), store.claim("b", 10)
     assert store.complete(job.id, a.attempt, stats={"rays": 1}, image_key=f"{job.id}-1")
+    assert store.get(job.id).frames_done == 1
     assert store.fail(job.id, b.attempt, error="render failed: boom")
     assert [f.status for f in store.frames(job.id)] == ["succeeded", "failed", "cancelled"]
     retried = store.retry(job.id, frames_only=True)
     assert retried.status is JobStatus.QUEUED and retried.error is None
+    assert retried.frames_done == 1  # frame 1 kept its image
     frames = store.frames(job.id)
     assert [(f.status, f.image_key) for f in frames] == [
         ("succeeded", f"{job.id}-1"), ("queued", None), ("queued", None)
@@ -168,6 +171,7 @@ def test_retry_of_failed_frames_keeps_the_succeeded_ones(store):
     assert store.complete(job.id, d.attempt, stats={"rays": 1}, image_key=f"{job.id}-y")
     done = store.get(job.id)
     assert done.status is JobStatus.SUCCEEDED and done.stats["rays"] == 3
+    assert (done.frames_done, done.frames_total) == (3, 3)
 
 
 def test_a_whole_retry_renders_every_frame_again(store):
@@ -175,6 +179,6 @@ def test_a_whole_retry_renders_every_frame_again(store):
     a, b = store.claim("a", 10), store.claim("b", 10)
     assert store.complete(job.id, a.attempt, stats={}, image_key=f"{job.id}-1")
     assert store.fail(job.id, b.attempt, error="render failed: boom")
-    store.retry(job.id)
+    assert store.retry(job.id).frames_done == 0
     assert [(f.status, f.image_key) for f in store.frames(job.id)] == [("queued", None)] * 2
     assert [store.claim("c", 10).task.frame, store.claim("d", 10).task.frame] == [1, 2]

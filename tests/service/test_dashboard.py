@@ -179,6 +179,10 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     scenes = [("spheres-floor.json", 2), ("mirrors.json", 0), ("brass-sphere.json", 1)]
     docs = [example(name, 320, 240) for name, _ in scenes]
     ids = [_submit(http, doc, p) for doc, (_, p) in zip(docs, scenes, strict=True)]
+    animation = _submit(
+        http, {**example("brass-sphere.json", 64, 48), "frames": {"start": 1, "end": 3}}
+    )
+    ids.append(animation)  # its thumbnail is its last frame's preview
     _started(browser), _blocked(browser)
     browser.get(server.url + "/")
     for job_id in ids:
@@ -190,6 +194,8 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
         return img && img.complete && img.naturalWidth > 0 && img.src.startsWith("blob:");
     }})"""
     _wait(browser, lambda d: all(_js(d, loaded)))
+    frames = f"tr[data-job-id='{animation}'] td:nth-child(6)"
+    assert browser.find_element("css selector", frames).text == "3 / 3"
     assert _js(browser, "return document.querySelector('#queue-finished').textContent") != "0"
     # sort by priority, highest first
     _js(browser, "document.querySelector(\"th[data-sort='priority']\").click()")
@@ -239,6 +245,15 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
         _shot(browser, "dashboard-job", tmp_path)
     finally:
         browser.set_window_size(1280, 800)
+    # a many-frame job's page: its last frame (the preview, 1:1 at this size), the
+    # frames table, and its sequence as archives or videos
+    browser.get(f"{server.url}/#/jobs/{animation}")
+    _wait(browser, lambda d: _js(d, image) == 64)
+    _wait(browser, lambda d: len(d.find_elements("css selector", "#frames tbody tr")) == 3)
+    formats = [
+        b.get_attribute("data-format") for b in browser.find_elements("css selector", ".format")
+    ]
+    assert formats == ["png", "exr", "mp4", "webm"]
     _no_errors(browser)
 
 

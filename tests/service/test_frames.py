@@ -54,6 +54,11 @@ def test_frames_list_and_frame_images(api):
         (4, "succeeded", 1), (5, "succeeded", 1), (6, "succeeded", 1),
     ]  # fmt: skip
     assert frames[1]["links"]["image"] == f"/v1/jobs/{job_id}/frames/5/image"
+    assert api.get(f"/v1/jobs/{job_id}").json()["frames"] == {"done": 3, "total": 3}
+    queued = api.post("/v1/jobs", json={**STILL, "frames": {"start": 1, "end": 24}}).json()
+    assert queued["frames"] == {"done": 0, "total": 24}  # the dashboard's Frames column
+    still = api.post("/v1/jobs", json=STILL).json()
+    assert "frames" not in still and "frames" not in api.get("/v1/jobs").json()["jobs"][0]
     png = api.get(frames[1]["links"]["image"])
     assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
     exr = api.get(f"/v1/jobs/{job_id}/frames/6/image", params={"format": "exr"})
