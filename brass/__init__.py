@@ -31,7 +31,7 @@ _EXPORTS = {
     "Scene": "brass.scene",
     "SceneError": "brass.scene",
     "Client": "brass.client",
-    "Job": "brass.client",
+    "Job": "brass.job",
     "JobPage": "brass.client",
     "BrassError": "brass.errors",
     "ApiError": "brass.errors",

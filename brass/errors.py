@@ -18,6 +18,7 @@ __all__ = [
     "Unsupported",
     "WaitTimeout",
     "api_error",
+    "checked",
 ]
 
 
@@ -111,3 +112,14 @@ def api_error(status: int, body: object, text: str = "") -> ApiError:
     """The typed error for an error response (``body``: its parsed JSON, if any)."""
     problem = body if isinstance(body, dict) else {"detail": text[:500] or str(body)}
     return _BY_STATUS.get(status, ApiError)(status, problem)
+
+
+def checked(response):
+    """``response`` (an httpx response) if it succeeded; else its typed error raised."""
+    if response.status_code < 400:
+        return response
+    try:
+        body = response.json()
+    except ValueError:
+        body = None
+    raise api_error(response.status_code, body, response.text)

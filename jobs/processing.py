@@ -56,11 +56,28 @@ class TaskProcessing:
         except OSError as exc:  # the asset cannot be read here: this host's fault
             self._storage_fault(claim, f"cannot read the scene's assets: {exc}")
             return
+        rows = None if task is None else task.rows
         keeper = self._keeper(claim)
+        live = LivePreview(scene.camera.width, scene.camera.height, rows,
+                           delay=self.preview_seconds, always=rows is not None)  # fmt: skip
+        with keeper:
+            result = self._render(claim, renderer, scene, keeper, live)
+            if result is None:
+                return
+            if keeper.lost.is_set():  # lost during the last tile: write nothing
+                log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
+                return
+            stored = self._store_result(claim, result, preview=live.final(result.image))
+        if stored and rows is not None:
+            self._assemble_if_last(claim)
+
+    def _render(self, claim: Claim, renderer: Renderer, scene, keeper: LeaseKeeper, live):
+        """Render the claim's task, its progress and live preview going to the lease
+        thread, and estimate its error; the result, or None once the task was
+        handed back (a stop), lost (cancelled, taken up again) or failed."""
+        job, attempt = claim.job, claim.attempt
+        rows = None if claim.task is None else claim.task.rows
         why: list[str] = []
-        band = {} if task is None or task.rows is None else {"rows": task.rows}
-        live = LivePreview(scene.camera.width, scene.camera.height, task and task.rows,
-                           delay=self.preview_seconds, always=bool(band))  # fmt: skip
 
         def progress(fraction: float) -> None:
             keeper.preview = live.blob
@@ -75,37 +92,26 @@ class TaskProcessing:
                 why.append("lost")
             return bool(why)
 
-        with keeper:
-            try:
-                result = renderer.render(scene, progress=progress, cancelled=cancelled,
-                                         tile_rows=self.tile_rows, on_rows=live.on_rows, **band)  # fmt: skip
-                if not band:  # a band of a tiled job is not estimated (docs/service.md)
-                    result = check_error(renderer, scene, result, self.error_estimate, lambda s:
-                        renderer.render(s, progress=progress, cancelled=cancelled,
-                                        tile_rows=self.tile_rows))  # fmt: skip
-            except RenderCancelled:
-                if why == ["stop"] and self.store.release(job.id, attempt):
-                    log.info("worker %s: job %s handed back to the queue", self.worker_id, job.id)
-                elif why != ["stop"]:
-                    log.info(
-                        "worker %s: job %s cancelled or taken up again", self.worker_id, job.id
-                    )
-                return
-            except RenderError as exc:
-                self._reset_renderer()
-                self._fail(claim, str(exc))
-                return
-            except Exception as exc:  # any render failure fails the job only
-                log.exception("worker %s: job %s: render failed", self.worker_id, job.id)
-                self._reset_renderer()
-                self._fail(claim, f"render failed: {type(exc).__name__}: {exc}")
-                return
-            if keeper.lost.is_set():  # lost during the last tile: write nothing
-                log.info("worker %s: job %s finished but no longer ours", self.worker_id, job.id)
-                return
-            stored = self._store_result(claim, result, preview=live.final(result.image))
-        if stored and task is not None and task.rows is not None:
-            self._assemble_if_last(claim)
+        options = {"progress": progress, "cancelled": cancelled, "tile_rows": self.tile_rows}
+        try:
+            if rows is not None:  # a band of a tiled job is not estimated (docs/service.md)
+                return renderer.render(scene, rows=rows, on_rows=live.on_rows, **options)
+            result = renderer.render(scene, on_rows=live.on_rows, **options)
+            return check_error(renderer, scene, result, self.error_estimate,
+                               lambda s: renderer.render(s, **options))  # fmt: skip
+        except RenderCancelled:
+            if why == ["stop"] and self.store.release(job.id, attempt):
+                log.info("worker %s: job %s handed back to the queue", self.worker_id, job.id)
+            elif why != ["stop"]:
+                log.info("worker %s: job %s cancelled or taken up again", self.worker_id, job.id)
+        except RenderError as exc:
+            self._reset_renderer()
+            self._fail(claim, str(exc))
+        except Exception as exc:  # any render failure fails the job only
+            log.exception("worker %s: job %s: render failed", self.worker_id, job.id)
+            self._reset_renderer()
+            self._fail(claim, f"render failed: {type(exc).__name__}: {exc}")
+        return None
 
     def _task_scene(self, document: dict, task):
         """The scene the task renders: the job's, resolved; of a frame, that frame's."""

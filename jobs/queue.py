@@ -173,31 +173,32 @@ class JobQueue:
             "notify_url": notify_url,  # checked by the caller (jobs.webhooks.check_url)
             "frames_total": len(tasks.frame_numbers(scene)),
         }
+        return self.db.run(
+            lambda retrying: self._insert(row, planned, body_sha256, max_queue, retrying)
+        )
 
-        def insert(retrying: bool) -> tuple[Job, bool]:
-            if retrying:
-                with contextlib.suppress(JobNotFound), self.db.read() as conn:
-                    return get_job(conn, job_id), True
-            with self.db.write() as conn:
-                self.db.backend.submit_lock(conn)
-                if idempotency_key is not None:
-                    existing = conn.execute(
-                        sa.select(*JOB_COLUMNS).where(jobs_t.c.idempotency_key == idempotency_key)
-                    ).first()
-                    if existing is not None:
-                        return _replay(job_from_row(existing), body_sha256), False
-                if (
-                    max_queue is not None
-                    and (depth := conn.execute(_QUEUED).scalar_one()) >= max_queue
-                ):
-                    raise QueueFull(depth, max_queue)
-                conn.execute(jobs_t.insert().values({**row, "created_at": self.db.now(conn)}))
-                conn.execute(tasks_t.insert(), [{"job_id": job_id, **t} for t in planned])
-                self.db.backend.notify_submitted(conn)
-                emit_status(conn, job_id)
+    def _insert(self, row: dict, planned: list, body_sha256: str, max_queue, retrying: bool):
+        """Insert the job ``row`` and its ``planned`` tasks (one transaction, under the
+        submit lock); ``(job, created)``, a replay of its Idempotency-Key answered."""
+        job_id, idempotency_key = row["id"], row["idempotency_key"]
+        if retrying:
+            with contextlib.suppress(JobNotFound), self.db.read() as conn:
                 return get_job(conn, job_id), True
-
-        return self.db.run(insert)
+        with self.db.write() as conn:
+            self.db.backend.submit_lock(conn)
+            if idempotency_key is not None:
+                existing = conn.execute(
+                    sa.select(*JOB_COLUMNS).where(jobs_t.c.idempotency_key == idempotency_key)
+                ).first()
+                if existing is not None:
+                    return _replay(job_from_row(existing), body_sha256), False
+            if max_queue is not None and (depth := conn.execute(_QUEUED).scalar_one()) >= max_queue:
+                raise QueueFull(depth, max_queue)
+            conn.execute(jobs_t.insert().values({**row, "created_at": self.db.now(conn)}))
+            conn.execute(tasks_t.insert(), [{"job_id": job_id, **t} for t in planned])
+            self.db.backend.notify_submitted(conn)
+            emit_status(conn, job_id)
+            return get_job(conn, job_id), True
 
     def get(self, job_id: str) -> Job:
         def read(_):

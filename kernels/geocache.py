@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from kernels.bvh import BUILDER_VERSION, LEAF_SIZE
+from kernels.defaults import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.files import atomic_write
 from kernels.instancing import (
     PREPARED_PREFIX,
@@ -65,10 +66,6 @@ __all__ = [
 ]
 
 log = logging.getLogger("brass.geocache")
-
-GiB = 1 << 30
-DEFAULT_HOST_BYTES = 4 * GiB
-DEFAULT_DEVICE_BYTES = 1 * GiB
 
 # The entry layout: MAGIC, the header's length (u64 LE), the header (JSON),
 # zero padding to _ALIGN, then each array's bytes at its (aligned) offset.

@@ -296,12 +296,7 @@ class Renderer:
                 progress = self._reporting(out, image, on_rows, progress)
             self._run_tiles(kernel, cam.width, (y0, y1), feats.block, tile_rows,
                             settings.samples_per_pixel, progress, cancelled)  # fmt: skip
-            # Map once so the host view is coherent (a no-op copy on PoCL's CPU device)
-            mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0,
-                                              image.shape, image.dtype)  # fmt: skip
-            if mapped.ctypes.data != image.ctypes.data:
-                image[...] = mapped
-            mapped.base.release()
+            self._read_back(out, image)
             del args
         except cl.MemoryError as exc:
             raise RenderError(f"out of device memory: {exc}") from exc
@@ -313,6 +308,15 @@ class Renderer:
             stats["rays"] = cam.width * (y1 - y0) * settings.samples_per_pixel
             stats["mrays_per_s"] = stats["rays"] / max(t_end - t_start, 1e-9) / 1e6
         return RenderResult(image, stats)
+
+    def _read_back(self, out, image: np.ndarray) -> None:
+        """Map ``out`` once so ``image`` (its host memory) is coherent: a no-op on
+        PoCL's CPU device, a copy where the device kept its own memory."""
+        mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0,
+                                          image.shape, image.dtype)  # fmt: skip
+        if mapped.ctypes.data != image.ctypes.data:
+            image[...] = mapped
+        mapped.base.release()
 
     def _reporting(self, out, image: np.ndarray, on_rows, progress):
         """The progress callback that first hands the finished rows to ``on_rows``,

@@ -27,8 +27,8 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from jobs.defaults import JOB_RETENTION_SECONDS, MAX_CONVERT_PIXELS, SCENE_RETENTION_SECONDS
 from jobs.tags import parse_tags
+from kernels.defaults import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.error_estimate import EstimateSettings
-from kernels.geocache import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.scene import SceneLimits
 
 __all__ = ["Settings", "is_loopback", "token_weakness"]

@@ -64,3 +64,17 @@ def test_token_file_gives_the_token(tmp_path):
     assert Settings(token_file=path, token="direct").token_value == "direct"
     with pytest.raises(ValueError, match="token_file"):
         _ = Settings(token_file=tmp_path / "missing").token_value
+
+
+def test_reading_the_settings_loads_no_job_store_and_no_geometry_code():
+    """The API process and ``brass render`` read the settings: their defaults come
+    from modules that import nothing (jobs.defaults, kernels.defaults)."""
+    import subprocess
+    import sys
+
+    probe = "import sys, service.settings; print(' '.join(sorted(sys.modules)))"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=60, check=True)  # fmt: skip
+    loaded = set(done.stdout.split())
+    for module in ("sqlalchemy", "kernels.geocache", "kernels.bvh", "kernels.instancing"):
+        assert module not in loaded, module

@@ -360,6 +360,28 @@ def get_image(
     """The rendered image (409 until the job has succeeded, 410 once expired); of a
     many-frame job, an archive of all its frames (or a video)."""
     asked = None if format in VIDEOS else _image_format(format)
+    job = _succeeded(store, job_id)
+    frames = [f for f in store.frames(job.id) if f.frame is not None]
+    if frames and not job.expired:
+        return frames_answer(job, frames, images, settings, asked or format, archive)
+    if format in VIDEOS or archive is not None:
+        message = "video formats and archive= are for a many-frame job; this one is a still"
+        raise Problem(
+            422, f"query: {message}", type="invalid-request", title="Invalid request parameters",
+            errors=[FieldError("query.format" if format in VIDEOS else "query.archive", message)],
+        )  # fmt: skip
+    fmt = asked or job.output_format
+    data = _still_bytes(job, images, settings, fmt)
+    info = FORMATS[fmt]
+    return Response(
+        data,
+        media_type=info.content_type,
+        headers={"Content-Disposition": f'inline; filename="{job.id}{info.extension}"'},
+    )
+
+
+def _succeeded(store, job_id: str) -> Job:
+    """The job, if it has succeeded; else 409 saying why it has no image (yet)."""
     job = _get(store, job_id)
     if job.finished and job.status is not JobStatus.SUCCEEDED:
         reason = f": {scrub_paths(job.error)}" if job.error else ""
@@ -376,26 +398,21 @@ def get_image(
             type="image-not-ready",
             title="No image yet",
         )
+    return job
+
+
+def _still_bytes(job: Job, images, settings, fmt: str) -> bytes:
+    """A still job's image as ``fmt``: 410 once expired, 422 if too large to convert."""
     expired = Problem(
         410,
         f"the image of job {job.id} has expired and was deleted",
         type="image-expired",
         title="Image expired",
     )
-    frames = [f for f in store.frames(job.id) if f.frame is not None]
-    if frames and not job.expired:
-        return frames_answer(job, frames, images, settings, asked or format, archive)
-    if format in VIDEOS or archive is not None:
-        message = "video formats and archive= are for a many-frame job; this one is a still"
-        raise Problem(
-            422, f"query: {message}", type="invalid-request", title="Invalid request parameters",
-            errors=[FieldError("query.format" if format in VIDEOS else "query.archive", message)],
-        )  # fmt: skip
     if job.expired or not job.image_key:
         raise expired
-    fmt = asked or job.output_format
     try:
-        data = images.get_bytes(job.image_key, fmt, max_pixels=settings.max_convert_pixels)
+        return images.get_bytes(job.image_key, fmt, max_pixels=settings.max_convert_pixels)
     except FileNotFoundError:
         raise expired from None
     except ImageTooLarge as exc:
@@ -405,12 +422,6 @@ def get_image(
             type="conversion-too-large",
             title="Image too large to convert",
         ) from None
-    info = FORMATS[fmt]
-    return Response(
-        data,
-        media_type=info.content_type,
-        headers={"Content-Disposition": f'inline; filename="{job.id}{info.extension}"'},
-    )
 
 
 @router.delete(
