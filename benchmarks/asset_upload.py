@@ -13,20 +13,17 @@ times and the server's peak memory (its ``VmHWM``).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from benchmarks.serving import clean_env, serving  # noqa: E402
 
 
 def grid_ply(path: Path, side: int) -> None:
@@ -70,23 +67,13 @@ def main() -> None:
         mesh = Path(tmp) / "grid.ply"
         grid_ply(mesh, args.side)
         print(f"{mesh.stat().st_size / 2**20:.0f} MiB, {args.side**2} vertices")
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
-        env["BRASS_BODY_TIMEOUT_SECONDS"] = "600"
-        cmd = [sys.executable, "-m", "service", "serve", "--workers", "0", "--port", str(port)]
-        cmd += ["--data-dir", str(Path(tmp) / "data")]
-        cmd += ["--database", args.database] if args.database else []
-        server = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL)
-        url = f"http://127.0.0.1:{port}"
-        try:
-            for _ in range(600):
-                with contextlib.suppress(httpx.HTTPError):
-                    if httpx.get(f"{url}/healthz").status_code == 200:
-                        break
-                time.sleep(0.1)
-            with Client(url, "", timeout=600) as client:
+        with serving(
+            Path(tmp) / "data",
+            database=args.database,
+            env=clean_env(BRASS_BODY_TIMEOUT_SECONDS=600),
+            keep_stderr=True,
+        ) as server:
+            with Client(server.url, "", timeout=600) as client:
                 t0 = time.perf_counter()
                 asset = client.upload(mesh)
                 first = time.perf_counter() - t0
@@ -97,10 +84,7 @@ def main() -> None:
             print(
                 f"stored in {first:.2f} s, found again in {again:.3f} s; {info['triangles']} faces"
             )
-            print(f"server peak RSS {peak_rss_mib(server.pid):.0f} MiB")
-        finally:
-            server.terminate()
-            server.wait(30)
+            print(f"server peak RSS {peak_rss_mib(server.proc.pid):.0f} MiB")
 
 
 if __name__ == "__main__":

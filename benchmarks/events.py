@@ -20,13 +20,8 @@ runs a webhook receiver on loopback:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,42 +35,14 @@ from httpx_sse import connect_sse
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.serving import clean_env, serving  # noqa: E402
 from jobs.store import JobStore  # noqa: E402
 
 SECRET = "whsec_" + "QnJhc3MgYmVuY2htYXJrIHdlYmhvb2sgc2VjcmV0IDMyYg=="
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def scene() -> dict:
     return json.loads((REPO / "examples" / "brass-sphere.json").read_text())
-
-
-def start_server(data: Path, database: str) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
-    env.update(
-        BRASS_WEBHOOK_SECRET=SECRET,
-        BRASS_WEBHOOK_ALLOWED_SCHEMES="http",
-        BRASS_WEBHOOK_ALLOWED_HOSTS="127.0.0.1",
-        BRASS_MAX_QUEUE="100000",
-    )
-    cmd = [sys.executable, "-m", "service", "serve", "--port", str(port), "--workers", "0"]
-    cmd += ["--data-dir", str(data), "--database", database]
-    log = open(data.parent / "serve.log", "ab")  # noqa: SIM115 (the server's lifetime)
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(600):
-        with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
-                return proc, url
-        time.sleep(0.1)
-    proc.kill()
-    raise SystemExit("brass serve did not start; see serve.log")
 
 
 class Follower:
@@ -172,16 +139,18 @@ def main() -> None:
         data = Path(tmp) / "data"
         data.mkdir()
         database = args.database or f"sqlite:///{data / 'brass.db'}"
-        proc, url = start_server(data, database)
-        try:
+        env = clean_env(
+            BRASS_WEBHOOK_SECRET=SECRET,
+            BRASS_WEBHOOK_ALLOWED_SCHEMES="http",
+            BRASS_WEBHOOK_ALLOWED_HOSTS="127.0.0.1",
+            BRASS_MAX_QUEUE=100000,
+        )
+        with serving(data, database=database, env=env, log=Path(tmp) / "serve.log") as server:
             store = JobStore(database)
-            follower, receiver = Follower(url), Receiver()
+            follower, receiver = Follower(server.url), Receiver()
             time.sleep(0.5)
             sse = sse_latencies(store, follower, args.events, args.gap)
             hooks = webhook_latencies(store, receiver, args.webhooks)
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(30)
     print(f"database: {database.split(':')[0]}")
     print("| latency | n | p50 ms | p95 ms | max ms |\n|---|---|---|---|---|")
     print(summary("state change -> SSE client", sse))

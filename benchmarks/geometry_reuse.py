@@ -19,8 +19,6 @@ import argparse
 import contextlib
 import hashlib
 import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,6 +28,9 @@ import httpx
 import trimesh
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks.serving import clean_env, serving  # noqa: E402
 
 
 def scene(asset: str, width: int, height: int) -> dict:
@@ -71,26 +72,10 @@ def run_job(url: str, doc: dict) -> tuple[float, dict]:
 
 @contextlib.contextmanager
 def server(data: Path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
-    env["BRASS_BODY_TIMEOUT_SECONDS"] = "600"
-    cmd = [sys.executable, "-m", "service", "serve", "--workers", "1", "--port", str(port),
-           "--data-dir", str(data)]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(600):
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{url}/healthz").status_code == 200:
-                    break
-            time.sleep(0.1)
-        yield url
-    finally:
-        proc.terminate()
-        proc.wait(60)
+    """``brass serve`` with one worker on ``data`` (SQLite); yields its URL."""
+    env = clean_env(BRASS_BODY_TIMEOUT_SECONDS=600)
+    with serving(data, workers=1, env=env, stop_timeout=60) as running:
+        yield running.url
 
 
 def report(name: str, took: float, stats: dict) -> None:

@@ -22,13 +22,8 @@ soon an idle worker sees a new job; ``--poll-seconds`` sets it for the run.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,6 +34,8 @@ import httpx
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from benchmarks.serving import clean_env, free_port, start_serve  # noqa: E402
 
 JSON = {"Content-Type": "application/json"}
 
@@ -51,42 +48,19 @@ def scene(width: int, height: int) -> bytes:
 
 class Server:
     def __init__(self, data_dir: Path, workers: int, poll_seconds: float):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
-        env = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
-        env["BRASS_POLL_SECONDS"] = str(poll_seconds)
-        env["BRASS_MAX_QUEUE"] = "100000"
-        self.log = open(data_dir.parent / f"serve-{self.port}.log", "wb")  # noqa: SIM115
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service",
-                "serve",
-                "--port",
-                str(self.port),
-                "--data-dir",
-                str(data_dir),
-            ]
-            + ["--workers", str(workers), "--log-level", "warning"],
-            cwd=REPO,
-            env=env,
-            stdout=self.log,
-            stderr=subprocess.STDOUT,
+        self.port = free_port()
+        self.log = data_dir.parent / f"serve-{self.port}.log"
+        self.serve = start_serve(
+            data_dir,
+            workers=workers,
+            port=self.port,
+            env=clean_env(BRASS_POLL_SECONDS=poll_seconds, BRASS_MAX_QUEUE=100000),
+            args=("--log-level", "warning"),
+            log=self.log,
+            cwd=REPO,  # read now: benchmarks.latency points it at a baseline's checkout
         )
-        self.client = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=120)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise SystemExit(
-                    f"brass serve exited with {self.proc.returncode}; see {self.log.name}"
-                )
-            with contextlib.suppress(httpx.HTTPError):
-                if self.client.get("/healthz").status_code == 200:
-                    return
-            time.sleep(0.1)
-        raise SystemExit("brass serve did not start")
+        self.proc = self.serve.proc
+        self.client = httpx.Client(base_url=self.serve.url, timeout=120)
 
     def submit(self, body: bytes) -> dict:
         r = self.client.post("/v1/jobs", content=body, headers=JSON)
@@ -118,9 +92,7 @@ class Server:
 
     def close(self) -> None:
         self.client.close()
-        self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(timeout=120)
-        self.log.close()
+        self.serve.stop(timeout=120)
 
 
 def _time(iso: str) -> float:

@@ -19,7 +19,6 @@ import contextlib
 import os
 import resource
 import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -28,30 +27,15 @@ from pathlib import Path
 import httpx
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks.serving import serving  # noqa: E402
+
 HEADERS = b"GET /v1/jobs HTTP/1.1\r\nHost: localhost\r\nX-Slow: "
 BODY = (
     b"POST /v1/jobs HTTP/1.1\r\nHost: localhost\r\nContent-Type: application/json\r\n"
     b"Content-Length: 1000000\r\n\r\n{"
 )
-
-
-def _serve(data_dir: str, port: int, env: dict[str, str]) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "service", "serve", "--workers", "0", "--port", str(port)]
-    proc = subprocess.Popen(
-        [*cmd, "--data-dir", data_dir],
-        cwd=REPO,
-        env={**os.environ, **env},
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        with contextlib.suppress(httpx.HTTPError):
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=5).status_code == 200:
-                return proc
-        time.sleep(0.2)
-    proc.kill()
-    raise SystemExit("brass serve did not start")
 
 
 def trickle(
@@ -130,16 +114,8 @@ def main() -> None:
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(soft, args.clients + 256)), hard))
     env = dict(e.split("=", 1) for e in args.env)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    with tempfile.TemporaryDirectory() as tmp:
-        proc = _serve(tmp, port, env)
-        try:
-            result = _run(port, args.clients, BODY if args.body else HEADERS, args.limit)
-        finally:
-            proc.terminate()
-            proc.wait(timeout=30)
+    with tempfile.TemporaryDirectory() as tmp, serving(tmp, env={**os.environ, **env}) as server:
+        result = _run(server.port, args.clients, BODY if args.body else HEADERS, args.limit)
     kind = "body" if args.body else "header"
     print(f"{args.clients} {kind} tricklers, server env {env or 'defaults'}:")
     for key, value in result.items():

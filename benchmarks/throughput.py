@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -42,6 +41,7 @@ import sqlalchemy as sa
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.serving import clean_env, start_serve  # noqa: E402
 from jobs.images import open_image_store  # noqa: E402
 from jobs.store import JobStore  # noqa: E402
 from tests.jobs.helpers import sha, tiny_scene  # noqa: E402
@@ -98,10 +98,9 @@ class Schema:
         self.admin.dispose()
 
 
-def env() -> dict:
-    e = {k: v for k, v in os.environ.items() if not k.startswith("BRASS_")}
-    e["PYTHONUNBUFFERED"] = "1"
-    return e
+def env(**extra) -> dict:
+    """The processes' environment: no BRASS_* from this one's, unbuffered output."""
+    return clean_env(PYTHONUNBUFFERED=1, **extra)
 
 
 def start_workers(url: str, n: int, tmp: Path) -> list[subprocess.Popen]:
@@ -234,31 +233,17 @@ def per_job_costs(url: str, n: int, tmp: Path) -> dict:
 
 
 def api_costs(url: str, n: int, tmp: Path) -> dict:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    data = tmp / "api"
-    e = env()
-    e["BRASS_MAX_QUEUE"] = "100000"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service", "serve", "--workers", "0", "--port", str(port)]
-        + ["--database", url, "--data-dir", str(data), "--log-level", "warning"],
-        cwd=REPO,
-        env=e,
-        stdout=open(tmp / "api.log", "wb"),  # noqa: SIM115
-        stderr=subprocess.STDOUT,
+    server = start_serve(
+        tmp / "api",
+        database=url,
+        env=env(BRASS_MAX_QUEUE=100000),
+        args=("--log-level", "warning"),
+        log=tmp / "api.log",
     )
-    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+    proc = server.proc
+    client = httpx.Client(base_url=server.url, timeout=60)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if client.get("/healthz").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.monotonic() < deadline, "the API did not start"
-            time.sleep(0.1)
+        client.get("/healthz")  # this client's connection, opened before what is measured
         with JobStore(url, migrate=False) as store:
             done, _ = store.list(status="succeeded", limit=n, include_scene=False)
         body = json.dumps(tiny_scene(16, 16)).encode()
@@ -287,8 +272,7 @@ def api_costs(url: str, n: int, tmp: Path) -> dict:
         measure("GET /v1/jobs/{id}", [("GET", f"/v1/jobs/{j.id}", {}) for j in done])
     finally:
         client.close()
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(30)
+        server.stop()
     return out
 
 
