@@ -210,9 +210,10 @@ function keepPreviewing(job) {
   tick();
 }
 
-async function framesTable(job) {
+// The frames of a many-frame job (null for a still, or where the server has no list).
+async function loadFrames(job) {
   if (framesMissing) return null;
-  const r = await api(job.links.frames || `${job.links.self}/frames`);
+  const r = await api(`${job.links.self}/frames`);
   if (r.status === 404 || r.status === 405) {
     // a missing route, not a missing job: stop asking
     framesMissing = r.status === 405 || !(await r.text()).includes("job-not-found");
@@ -220,7 +221,10 @@ async function framesTable(job) {
   }
   if (!r.ok) return null;
   const { frames } = await r.json();
-  if (!frames || (frames.length === 1 && frames[0].frame === null)) return null;
+  return !frames || (frames.length === 1 && frames[0].frame === null) ? null : frames;
+}
+
+function framesTable(frames) {
   return el(
     "table",
     { id: "frames" },
@@ -237,6 +241,11 @@ async function framesTable(job) {
   );
 }
 
+// What the page shows now: it is redrawn only when the job or its frames changed
+// (an event of another job leaves it alone: no flicker, no button swapped under the
+// pointer).
+let drawn = { id: null, what: null };
+
 export async function showJob(id) {
   let job;
   try {
@@ -244,11 +253,19 @@ export async function showJob(id) {
   } catch (error) {
     if (error.status === 404) {
       view.replaceChildren(el("p", { class: "error", text: `No job ${id} on this server.` }));
+      drawn = { id: null, what: null };
       return;
     }
     throw error;
   }
-  const [image, frames] = await Promise.all([preview(job), framesTable(job)]);
+  const frames = await loadFrames(job);
+  const what = JSON.stringify([job, frames]);
+  const current = document.getElementById("job");
+  if (current && current.dataset.jobId === id && drawn.id === id && drawn.what === what) {
+    keepPreviewing(job);
+    return;
+  }
+  const image = await preview(job);
   if (route().id !== id) return;
   redraw(
     view,
@@ -260,8 +277,9 @@ export async function showJob(id) {
       jobActions(job),
       el("div", { class: "columns" }, image, statsTable(job)),
       job.error ? el("div", {}, el("h3", { text: "Error" }), el("pre", { id: "job-error", class: "error", text: job.error })) : null,
-      frames ? el("div", {}, el("h3", { text: "Frames" }), frames) : null,
+      frames ? el("div", {}, el("h3", { text: "Frames" }), framesTable(frames)) : null,
     ),
   );
+  drawn = { id, what };
   keepPreviewing(job);
 }

@@ -311,6 +311,12 @@ def test_priority_cancel_and_retry_on_a_queued_jobs_page(browser, server, long_d
     assert not blocked and len(missing) == (not has_patch) + (not has_retry), errors
 
 
+def _preview_rows(text: str) -> tuple[int, int]:
+    """``(done, total)`` of the page's "... 136 of 370 preview rows rendered"."""
+    words = text.split(": ")[-1].split()
+    return (int(words[0]), int(words[2])) if len(words) > 2 and words[1] == "of" else (0, 0)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_a_rendering_jobs_page_shows_the_rows_so_far_and_leaves_a_typed_field_alone(
@@ -332,16 +338,14 @@ def test_a_rendering_jobs_page_shows_the_rows_so_far_and_leaves_a_typed_field_al
         _wait(browser, lambda d: d.find_elements("css selector", "#job[data-status='running']"))
 
         def partly(d) -> bool:
-            done, total = (_js(d, rows).split(": ")[-1].split(" preview rows")[0].split(" of ")
-                           + ["0", "0"])[:2]  # fmt: skip
-            return _js(d, preview) > 0 and 0 < int(done or 0) < int(total or 0)
+            done, total = _preview_rows(_js(d, rows))
+            return _js(d, preview) > 0 and 0 < done < total
 
         _wait(browser, partly)
         width = long_doc["camera"]["width"]
         assert _js(browser, preview) == -(
             -width // -(-max(width, long_doc["camera"]["height"]) // 512)
         )
-        _shot(browser, "dashboard-preview", tmp_path)
         # Type a priority and leave it unsent while the page redraws around it.
         # Until it has the focus, a redraw may replace the field between finding it
         # and clicking it: then find it again.
@@ -365,6 +369,42 @@ def test_a_rendering_jobs_page_shows_the_rows_so_far_and_leaves_a_typed_field_al
     finally:
         http.delete(f"/v1/jobs/{running}")
     _no_errors(browser)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_tiled_jobs_tiles_appear_on_its_page_as_two_workers_finish_them(
+    browser,  # noqa: F811
+    start_server,
+    long_doc,
+    tmp_path,
+):
+    """Two workers render a tiled frame (tiles of 32 rows): the page's preview fills
+    in tile by tile while the job runs, as the preview route reports."""
+    server = start_server(tmp_path / "tiled", workers=2, env={"BRASS_FRAME_TILE_ROWS": "32"})
+    http = server.client()
+    r = http.post("/v1/jobs", json=long_doc, headers=JSON, params={"tiled": "true"})
+    assert r.status_code == 202, r.text
+    job = r.json()["id"]
+    rows = "return document.getElementById('preview-rows')?.textContent || ''"
+    try:
+        browser.get(f"{server.url}/#/jobs/{job}")
+        s = -(-max(long_doc["camera"]["width"], long_doc["camera"]["height"]) // 512)
+        tile = -(-32 // s)  # preview rows of one tile, about
+
+        def tiles_so_far(d) -> bool:
+            done, total = _preview_rows(_js(d, rows))
+            return 2 * tile < done < total
+
+        _wait(browser, tiles_so_far)
+        assert http.get(f"/v1/jobs/{job}").json()["status"] == "running"
+        _shot(browser, "dashboard-preview", tmp_path)
+    finally:
+        http.delete(f"/v1/jobs/{job}")
+    _no_errors(browser)
+    # This server stops after the test: leave its page, whose polls would fail then
+    browser.get("about:blank")
+    _blocked(browser)
 
 
 @pytest.mark.slow
