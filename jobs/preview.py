@@ -107,22 +107,27 @@ class PreviewRows:
 class LivePreview:
     """A worker's preview of the task it renders: started once the render has run
     ``delay`` seconds (at once with ``always``, as for a tile), then kept up as rows
-    finish. ``on_rows`` is :meth:`kernels.render.Renderer.render`'s callback."""
+    finish, its blob packed again at most every ``delay`` seconds (the lease thread
+    writes none more often). ``on_rows`` is
+    :meth:`kernels.render.Renderer.render`'s callback."""
 
     def __init__(self, width: int, height: int, rows=None, *, delay: float, always: bool):
         y0, y1 = rows if rows is not None else (0, height)
         self._rows = PreviewRows(width, height, y0, min(y1, height))
         self._start = time.monotonic()
+        self._every = float(delay)
         self._delay = 0.0 if always else float(delay)
+        self._packed = -float("inf")  # when the blob was last packed
         self.started = False
         self.blob: bytes | None = None  # the newest, for the lease thread to write
 
     def on_rows(self, pixels: np.ndarray, done: int) -> None:
-        if not self.started and time.monotonic() - self._start < self._delay:
+        now = time.monotonic()
+        if not self.started and now - self._start < self._delay:
             return
         self.started = True
-        if self._rows.update(pixels, done):
-            self.blob = self._rows.blob()
+        if self._rows.update(pixels, done) and now - self._packed >= self._every:
+            self.blob, self._packed = self._rows.blob(), now
 
     def final(self, image: np.ndarray) -> bytes | None:
         """The whole task's preview from its finished ``image``, if one was started
