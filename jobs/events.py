@@ -184,11 +184,13 @@ def last_id(db: Database) -> int:
 
 def prune(db: Database, older_than_seconds: float) -> int:
     """Delete events older than ``older_than_seconds`` (a stream resuming from one of
-    them starts after the gap); how many."""
+    them starts after the gap), and the webhook deliveries that ended (delivered or
+    given up) as long ago; how many events."""
 
     def delete(_):
         with db.write() as conn:
             cutoff = outbox.db_clock(conn) - timedelta(seconds=older_than_seconds)
+            outbox.prune_ended(conn, cutoff)
             return conn.execute(events_t.delete().where(events_t.c.created_at < cutoff)).rowcount
 
     return db.run(delete)

@@ -36,6 +36,7 @@ __all__ = [
     "delivered",
     "enqueue",
     "give_up",
+    "prune_ended",
     "retry_at",
 ]
 
@@ -172,6 +173,14 @@ def retry_at(db: Database, msg_id: str, delay_seconds: float, error: str) -> Non
 def give_up(db: Database, msg_id: str, error: str) -> None:
     """No more attempts for ``msg_id`` (its deadline passed)."""
     _update(db, msg_id, gave_up_at=_NOW, last_error=error[:2000])
+
+
+def prune_ended(conn: Connection, cutoff: datetime) -> int:
+    """Delete the deliveries that were delivered or given up before ``cutoff``; how
+    many (a pending one stays, however old: its deadline ends it)."""
+    o = outbox_t.c
+    ended = sa.or_(o.delivered_at < cutoff, o.gave_up_at < cutoff)
+    return conn.execute(outbox_t.delete().where(ended)).rowcount
 
 
 def deliveries(db: Database, job_id: str | None = None) -> list[Delivery]:

@@ -97,6 +97,13 @@ def test_a_finished_job_with_a_notify_url_owes_one_delivery(store):
     [done] = outbox.deliveries(store.db)
     assert done.delivered_at is not None and done.last_error is None
     assert outbox.claim_due(store.db, hold_seconds=0) == []
+    # An ended delivery goes with the events' retention, not before.
+    events.prune(store.db, 3600)
+    assert [x.id for x in outbox.deliveries(store.db)] == [d.id]
+    pending = submit(store, notify_url="https://example.org/other")
+    store.cancel(pending.id)
+    events.prune(store.db, 0)
+    assert [x.job_id for x in outbox.deliveries(store.db)] == [pending.id]  # not ended yet
 
 
 def test_prune_drops_old_events(store_url):
