@@ -130,11 +130,14 @@ FIELD_FLAGS = (
     ("--spp", "render.samples_per_pixel", positive_int, "render.samples_per_pixel (1, 4, 9, …)"),
     ("--depth", "render.max_depth", int, "render.max_depth (mirror bounces, 0 to 16)"),
     ("--precision", "render.precision", str, "render.precision (fp32 or fp64)"),
-)
+    ("--max-error", "render.max_error", float,
+     "render.max_error (the share of pixels beyond 2/255 of fp64 tolerated: an fp32 "
+     "render whose estimated 95 % bound is over it is rendered again in fp64)"),
+)  # fmt: skip
 
 
 def add_override_options(p: argparse.ArgumentParser) -> None:
-    """``--width/--height/--spp/--depth/--precision`` and ``-D PATH=VALUE``."""
+    """``--width/--height/--spp/--depth/--precision/--max-error`` and ``-D PATH=VALUE``."""
     g = p.add_argument_group("scene overrides (validated like the scene; errors name the field)")
     for flag, _path, kind, text in FIELD_FLAGS:
         g.add_argument(flag, type=kind, help=f"override {text}")
@@ -164,7 +167,7 @@ def scene_overrides(args: argparse.Namespace) -> dict:
             raise UsageError(f"-D {item}: {exc}") from None
         overrides[path.strip()] = parse_value(text)
     for flag, path, _kind, _text in FIELD_FLAGS:
-        value = getattr(args, flag[2:])
+        value = getattr(args, flag[2:].replace("-", "_"))
         if value is not None:
             overrides[path] = value
     return overrides

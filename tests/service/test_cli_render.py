@@ -163,6 +163,7 @@ def test_overrides_set_the_scene_fields(tmp_path):
         (["-D", "camera..fov=1"], "not a field path"),
         (["--precision", "fp16"], "render.precision"),
         (["--width", "0"], "--width"),
+        (["--max-error", "2"], "render.max_error"),
     ],
 )
 def test_bad_overrides_exit_2_naming_the_field(tmp_path, args, message):
@@ -170,6 +171,18 @@ def test_bad_overrides_exit_2_naming_the_field(tmp_path, args, message):
     res = brass("render", str(scene_path), "-o", str(tmp_path / "x.png"), *args)
     assert res.returncode == 2 and message in res.stderr, res.stderr
     assert "Traceback" not in res.stderr and not (tmp_path / "x.png").exists()
+
+
+def test_max_error_escalates_a_render_whose_estimate_is_over_it(tmp_path):
+    """``--max-error 0``: no fp32 estimate's bound is 0, so the render is done again in
+    fp64 and says why; the default (no budget) keeps fp32."""
+    scene_path, _ = small_scene(tmp_path, width=48, height=27)
+    strict = brass("render", str(scene_path), "-o", str(tmp_path / "a.png"), "--max-error", "0")
+    assert strict.returncode == 0, strict.stderr
+    assert "fp64: escalated: the fp32 estimate's 95 % upper bound" in strict.stdout
+    assert "exceeds max_error 0" in strict.stdout
+    plain = brass("render", str(scene_path), "-o", str(tmp_path / "b.png"))
+    assert plain.returncode == 0 and "escalated" not in plain.stdout, plain.stdout
 
 
 def test_progress_is_plain_lines_off_a_terminal(tmp_path):
