@@ -16,7 +16,6 @@ command line, where ``ps`` would show the database password and the token.
 
 from __future__ import annotations
 
-import ipaddress
 import json
 from functools import cached_property
 from pathlib import Path
@@ -30,6 +29,7 @@ from jobs.tags import parse_tags
 from kernels.defaults import DEFAULT_DEVICE_BYTES, DEFAULT_HOST_BYTES
 from kernels.error_estimate import EstimateSettings
 from kernels.scene import SceneLimits
+from service.tokens import is_loopback, token_weakness
 
 __all__ = ["Settings", "is_loopback", "token_weakness"]
 
@@ -472,38 +472,3 @@ class Settings(BaseSettings):
             f"refusing to bind to {self.host!r} without an API token: set BRASS_TOKEN "
             "(or --token), bind to 127.0.0.1, or pass --insecure-bind"
         )
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-# At least 32 random bytes: 64 hex digits (4 bits each) or 43 base64 characters (6 bits).
-_HEX = frozenset("0123456789abcdefABCDEF")
-_BASE64 = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_+/=")
-MAKE_TOKEN = 'python3 -c "import secrets; print(secrets.token_urlsafe(32))"'
-
-
-def token_weakness(token: str) -> str | None:
-    """Why ``token`` is not worth 32 random bytes, or None. The rule: 64 or more hex
-    digits, or 43 or more base64 (or url-safe base64) characters, at least 10 of them
-    different (which any random token has; "aaaa…" has not)."""
-    chars = set(token)
-    needed = 64 if chars <= _HEX else 43
-    if not chars <= _BASE64:
-        problem = "it has characters other than base64 (A-Z a-z 0-9 - _ + / =)"
-    elif len(token) < needed:
-        problem = f"it has {len(token)} characters, fewer than {needed}"
-    elif len(chars) < 10:
-        problem = f"it repeats {len(chars)} different characters"
-    else:
-        return None
-    return (
-        f"{problem}; use 32 random bytes: 64 or more hex digits or 43 or more base64 "
-        f"characters, e.g. from {MAKE_TOKEN}"
-    )
