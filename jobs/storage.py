@@ -53,7 +53,7 @@ def storage_problem(directories: Iterable[str | os.PathLike], need_bytes: int = 
 def image_dirs(images) -> list[Path]:
     """The local directories an image store writes masters to: an
     :class:`jobs.images.ImageStore`'s root; none for a
-    :class:`jobs.images.DatabaseImageStore` (masters go to the database)."""
+    :class:`jobs.db_images.DatabaseImageStore` (masters go to the database)."""
     root = getattr(images, "root", None)
     return [Path(root)] if root is not None else []
 

@@ -360,7 +360,7 @@ def run_worker_process(database_url: str, data_dir: str, **kw) -> None:
     starts it with multiprocessing's spawn). ``kw`` go to :class:`Worker`, except
     ``stop`` (an event, e.g. ``multiprocessing.Event``) which goes to
     :meth:`Worker.run_forever`, and ``cache_puts`` (see
-    :class:`jobs.images.DatabaseImageStore`)."""
+    :class:`jobs.db_images.DatabaseImageStore`)."""
     if not logging.getLogger().handlers:
         logging.basicConfig(
             level=os.environ.get("BRASS_LOG_LEVEL", "INFO"),

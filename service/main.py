@@ -20,8 +20,9 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 import service
+from jobs.db_images import DatabaseImageStore
 from jobs.housekeeping import sweep_images
-from jobs.images import DatabaseImageStore, ImageStore, open_image_store
+from jobs.images import ImageStore, open_image_store
 from jobs.store import JobStore
 from kernels.scene import Scene
 from service import guards

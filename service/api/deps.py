@@ -9,7 +9,8 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from jobs.assets import AssetStore, open_asset_store
-from jobs.images import DatabaseImageStore, ImageStore
+from jobs.db_images import DatabaseImageStore
+from jobs.images import ImageStore
 from jobs.store import JobStore
 from service.problems import Problem
 from service.settings import Settings
