@@ -42,6 +42,7 @@ from jobs.images import (
     _task_keys,
     image_key,
     parse_image_key,
+    stamped,
 )
 from jobs.schema import images as images_t
 from jobs.schema import jobs as jobs_t
@@ -83,6 +84,7 @@ class DatabaseImageStore:
         from kernels.image import encode_image
 
         key = image_key(job_id, attempt)
+        metadata = stamped(metadata)
         extra = _extra_formats(formats) if self.cache_puts else ()
         # Encoded on the encoder thread meanwhile; a copy cached for a key that is then
         # not stored (NotOwned) is dropped by prune_cache.

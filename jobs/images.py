@@ -50,6 +50,7 @@ import re
 import shutil
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
@@ -125,8 +126,10 @@ _JOB_ID = re.compile(r"[0-9a-f]{32}")
 _KEY = re.compile(r"([0-9a-f]{32})-([1-9][0-9]{0,9})")
 MASTER = "master.exr"
 # Metadata carried from the master into conversions (PNG keeps all as text; TIFF
-# and JPEG keep only the standard tags, see kernels.image).
-_CARRIED = ("Software", "ImageDescription")
+# and JPEG keep only the standard tags, see kernels.image). DateTime is the time the
+# image was stored, the same in every format (else OpenImageIO writes each file's
+# own write time, and a conversion would not be the file put wrote).
+_CARRIED = ("DateTime", "Software", "ImageDescription")
 
 
 def image_key(job_id: str, attempt: int) -> str:
@@ -153,6 +156,14 @@ def _task_keys(which) -> sa.Select:
 def _database(store) -> Database:
     """The :class:`Database` of a JobStore (or a Database itself)."""
     return store if isinstance(store, Database) else store.db
+
+
+def stamped(metadata: dict) -> dict:
+    """``metadata`` with ``DateTime`` (now, UTC, as TIFF and EXIF write it) unless it
+    has one: what every format of one stored image carries."""
+    if "DateTime" in metadata:
+        return metadata
+    return {**metadata, "DateTime": datetime.now(UTC).strftime("%Y:%m:%d %H:%M:%S")}
 
 
 def _carried(metadata: dict) -> dict:
@@ -224,8 +235,7 @@ def _convert(master: Path, format: str, max_pixels: int) -> bytes:
     if width * height > max_pixels:
         raise ImageTooLarge(width, height, max_pixels)
     pixels, found = read_image(master, "exr")
-    metadata = {k: v for k, v in found.items() if k.startswith("brass:") or k in _CARRIED}
-    return encode_image(pixels, format, metadata=metadata)
+    return encode_image(pixels, format, metadata=_carried(found))
 
 
 class FileImageStore:
@@ -248,7 +258,7 @@ class FileImageStore:
         directory = self._dir(key)
         directory.mkdir(parents=True, exist_ok=True)
         fsync_dir(directory.parent)
-        _write_attempt(directory, image, metadata, extra)
+        _write_attempt(directory, image, stamped(metadata), extra)
         return key
 
     def cache_format(self, image_key: str, image, metadata: dict, format: str) -> None:

@@ -4,6 +4,8 @@ the faster encoder settings keep every pixel of the previous ones."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import OpenImageIO as oiio
 import pytest
@@ -70,11 +72,14 @@ def test_the_png_keeps_every_pixel_of_the_previous_encoder(tmp_path):
 @pytest.mark.parametrize("fmt", ["png", "jpg", "tiff"])
 def test_the_jobs_format_is_written_at_put_and_is_what_a_conversion_makes(store, tmp_path, fmt):
     """Both stores: the first fetch reads the file ``put`` wrote, and those bytes are
-    the ones a conversion from the master gives (on a host that has only the master)."""
+    the ones a conversion from the master gives (on a host that has only the master),
+    later: every format carries the time the image was stored, not its own write time."""
     images = open_image_store(store, tmp_path / "worker-host")
     job_id, attempt = running(store)
     metadata = {"Software": "brass", "brass:job_id": job_id, "brass:attempt": attempt}
     key = images.put(job_id, attempt, busy_image(), metadata, formats=(fmt, "exr"))
+    if fmt == "tiff":  # TIFF has a DateTime tag: convert in another second
+        time.sleep(1.05)
     written = (
         (images if isinstance(images, FileImageStore) else images.cache)
         .path(key)
