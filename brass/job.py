@@ -221,6 +221,18 @@ class Job:
         params = {"frame": frame} if frame is not None else None
         return self.client._request("GET", url, params=params).content
 
+    def save_preview(self, path: str | os.PathLike | None = None, frame: int | None = None) -> Path:
+        """Write :meth:`preview` to ``path`` (default ``<job id>-preview.png`` in the
+        current directory), whole or not at all; the path written."""
+        from kernels.files import atomic_write
+
+        if path is None:
+            if not _SAFE_ID.fullmatch(self.id):
+                raise ValueError(f"job id {self.id!r} is not usable as a file name; give a path")
+            path = f"{self.id}-preview.png"
+        atomic_write(path, self.preview(frame), durable=False)
+        return Path(path)
+
     def _image_response(self, format: str | None) -> httpx.Response:
         params = {"format": format} if format else None
         return self.client._request("GET", self.info.links.image, params=params)

@@ -22,7 +22,7 @@ import numpy as np
 import sqlalchemy as sa
 
 from jobs.schema import tasks as tasks_t
-from jobs.tasks import total_stats
+from jobs.tasks import of_frame, total_stats
 
 __all__ = ["assemble", "assemble_frame", "tile_keys"]
 
@@ -31,10 +31,9 @@ def tile_keys(store, job_id: str, frame: int | None) -> list:
     """The frame's succeeded tiles, top to bottom: rows with ``y0, y1, image_key,
     stats``."""
     t = tasks_t.c
-    same = t.frame.is_(None) if frame is None else t.frame == frame
     return store.db.all(
         sa.select(t.y0, t.y1, t.image_key, t.stats)
-        .where(t.job_id == job_id, same, t.kind == "render", t.status == "succeeded")
+        .where(of_frame(job_id, frame), t.kind == "render", t.status == "succeeded")
         .order_by(t.y0)
     )
 

@@ -114,11 +114,10 @@ class Leases:
         def claim(_):
             with self.db.write() as conn:
                 t = tasks.tasks_t.c
-                same = t.frame.is_(None) if frame is None else t.frame == frame
                 seq = conn.execute(
                     self.db.backend.lock_rows(
                         sa.select(t.seq).where(
-                            t.job_id == job_id, same, t.kind == "assemble", t.status == _Q
+                            tasks.of_frame(job_id, frame), t.kind == "assemble", t.status == _Q
                         )
                     )
                 ).scalar()

@@ -2,13 +2,13 @@
 :class:`jobs.worker.Worker`): resolve the task's scene (the job's, one frame of it),
 render it (a whole image or a tile's rows) with the lease kept alive and a live
 preview kept up (:mod:`jobs.preview`), estimate its error, store the image and
-complete the task; or fail it, defer it on a storage
-fault, hand it back on shutdown, or write nothing once the claim is no longer ours.
+complete the task; or fail it, defer it on a storage fault, hand it back on
+shutdown, or write nothing once the claim is no longer ours.
 
 The attributes it uses are the worker's: ``store``, ``images``, ``assets``,
-``geometry``, ``limits``, ``lease_seconds``, ``heartbeat_seconds``, ``preview_seconds``, ``tile_rows``,
-``error_estimate``, ``worker_id``, ``_storage``, ``_last_beat``, and its methods
-``_interrupt_now`` and ``_reset_renderer``.
+``geometry``, ``limits``, ``lease_seconds``, ``heartbeat_seconds``,
+``preview_seconds``, ``tile_rows``, ``error_estimate``, ``worker_id``, ``_storage``,
+``_last_beat``, and its methods ``_interrupt_now`` and ``_reset_renderer``.
 """
 
 from __future__ import annotations

@@ -44,6 +44,7 @@ __all__ = [
     "frame_list",
     "frame_previews",
     "frames_done",
+    "of_frame",
     "owned",
     "plan",
     "settle",
@@ -90,6 +91,16 @@ class Task:
 
 # Every column but the preview blob, which only GET /v1/jobs/{id}/preview reads.
 _ROW = [c for c in tasks_t.c if c.name != "preview"]
+# A frame's final task: its untiled render, or the assembly of its tiles.
+_FINAL = sa.or_(
+    tasks_t.c.kind == "assemble", sa.and_(tasks_t.c.kind == "render", tasks_t.c.y0.is_(None))
+)
+
+
+def of_frame(job_id: str, frame: int | None):
+    """The WHERE clause of the tasks of ``job_id``'s ``frame`` (None: a still's)."""
+    t = tasks_t.c
+    return sa.and_(t.job_id == job_id, t.frame.is_(None) if frame is None else t.frame == frame)
 
 
 def _task(row) -> Task:
@@ -347,18 +358,17 @@ def ready_assembly(conn: Connection, job_id: str, frame: int | None) -> bool:
     """If every tile of ``frame`` has succeeded, queue its waiting assemble task.
     Called with the job row locked (so the last two tiles cannot both miss it)."""
     t = tasks_t.c
-    same = t.frame.is_(None) if frame is None else t.frame == frame
     left = conn.execute(
         sa.select(sa.func.count())
         .select_from(tasks_t)
-        .where(t.job_id == job_id, same, t.kind == "render", t.status != _S)
+        .where(of_frame(job_id, frame), t.kind == "render", t.status != _S)
     ).scalar_one()
     if left:
         return False
     return bool(
         conn.execute(
             tasks_t.update()
-            .where(t.job_id == job_id, same, t.kind == "assemble", t.status == _W)
+            .where(of_frame(job_id, frame), t.kind == "assemble", t.status == _W)
             .values(status=_Q)
         ).rowcount
     )
@@ -379,9 +389,8 @@ def _progress(conn: Connection, job_id: str) -> float:
 def frames_done(conn: Connection, job_id: str) -> int:
     """How many of a many-frame job's frames have succeeded (0 for a still)."""
     t = tasks_t.c
-    final = sa.or_(t.kind == "assemble", t.y0.is_(None))
     stmt = sa.select(sa.func.count()).where(
-        t.job_id == job_id, t.frame.is_not(None), t.status == _S, final
+        t.job_id == job_id, t.frame.is_not(None), t.status == _S, _FINAL
     )
     return conn.execute(stmt).scalar_one()
 
@@ -392,9 +401,8 @@ def settle(conn: Connection, job_id: str, now: datetime, **job_values) -> str:
     (an untiled render, or the assembly) has; failed once any task has; running
     while any task runs or is done; else queued (nothing of it started)."""
     t = tasks_t.c
-    final = sa.or_(t.kind == "assemble", sa.and_(t.kind == "render", t.y0.is_(None)))
     rows = conn.execute(
-        sa.select(t.status, t.frame, t.image_key, t.stats, t.error, final.label("final"))
+        sa.select(t.status, t.frame, t.image_key, t.stats, t.error, _FINAL.label("final"))
         .where(t.job_id == job_id)
         .order_by(t.n)
     ).all()
@@ -470,8 +478,7 @@ def frame_list(conn: Connection, job_id: str) -> list[FrameInfo]:
 def frame_previews(conn: Connection, job_id: str, frame: int | None) -> list:
     """The ``preview`` column of the render tasks of ``frame``, top to bottom."""
     t = tasks_t.c
-    same = t.frame.is_(None) if frame is None else t.frame == frame
-    stmt = sa.select(t.preview).where(t.job_id == job_id, same, t.kind == "render")
+    stmt = sa.select(t.preview).where(of_frame(job_id, frame), t.kind == "render")
     return list(conn.execute(stmt.order_by(t.n)).scalars())
 
 

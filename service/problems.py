@@ -107,6 +107,11 @@ def _request_validation_problem(exc: RequestValidationError) -> Problem:
 _ABSOLUTE_PATH = re.compile(r"(?<![\w/.~-])(?:/[^\s/'\"`:;,()<>\[\]{}]+){2,}")
 
 
+def job_not_found(job_id: str) -> Problem:
+    """The 404 of a job id the store does not have (the dashboard reads its type)."""
+    return Problem(404, f"no job with id {job_id!r}", type="job-not-found", title="Job not found")
+
+
 def body_too_large(what: str, limit: int, setting: str) -> Problem:
     """The 413 of a request body past ``limit`` bytes, naming the setting that sets it."""
     return Problem(

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import time
 from pathlib import Path
@@ -114,13 +113,10 @@ def _wait_and_save(client, job, args: argparse.Namespace) -> int:
 
 def _save_preview(job, output: str | None) -> int:
     """Write the job's live preview (a PNG) to ``output`` or <job id>-preview.png."""
-    from kernels.files import atomic_write
-
-    if output is None and not re.fullmatch(r"[0-9a-f]{32}", job.id):
-        return fail(EXIT_USAGE, f"job id {job.id!r} is not usable as a file name: give -o")
-    path = output or f"{job.id}-preview.png"
-    atomic_write(path, job.preview(), durable=False)
-    print(path)
+    try:
+        print(job.save_preview(output))
+    except ValueError as exc:  # an id that is no file name: -o names one
+        return fail(EXIT_USAGE, f"{exc} (-o)")
     return EXIT_OK
 
 

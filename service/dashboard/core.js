@@ -123,6 +123,17 @@ export function route() {
 }
 
 
+// The live preview of the frame a job renders (api.md's links are self and image only).
+export function previewURL(job) {
+  return `${job.links.self}/preview`;
+}
+
+// A finished job's picture: its PNG; a many-frame job's image is an archive, so its
+// preview (the last frame, scaled) instead.
+export function pictureURL(job) {
+  return job.frames ? previewURL(job) : `${job.links.image}?format=png`;
+}
+
 export function framesText(job) {
   const f = job.frames;
   if (f && typeof f === "object" && "total" in f) return `${f.done ?? 0} / ${f.total}`;

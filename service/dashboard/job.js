@@ -1,8 +1,8 @@
 // Brass dashboard: one job's page (image, formats, stats, frames, the actions).
 
 import {
-  FINISHED, Unauthorized, api, blobURL, el, failure, getJSON, hooks, labelsOf, progressBar, redraw, route, say,
-  seconds, view, when,
+  FINISHED, Unauthorized, api, blobURL, el, failure, getJSON, hooks, labelsOf, pictureURL, previewURL,
+  progressBar, redraw, route, say, seconds, view, when,
 } from "./core.js";
 
 const FORMATS = ["png", "exr", "tiff", "jpg"];
@@ -128,8 +128,7 @@ async function preview(job) {
     if (keep && keep.dataset.job === job.id) return keep.parentNode;
     img.dataset.job = job.id;
     try {
-      // a many-frame job shows its last frame, scaled (its image is an archive)
-      img.src = await blobURL(job.frames ? `${job.links.self}/preview` : `${job.links.image}?format=png`);
+      img.src = await blobURL(pictureURL(job));
     } catch (error) {
       if (error instanceof Unauthorized) throw error;
       return el("div", { id: "preview" }, el("p", { class: "error", text: `No image: ${error.message}` }));
@@ -169,7 +168,7 @@ async function fetchPreview(job) {
   if (live.busy) return;
   live.busy = true;
   try {
-    const r = await api(`${job.links.self}/preview`); // api.md's links: self and image
+    const r = await api(previewURL(job));
     if (!r.ok) return;
     const url = URL.createObjectURL(await r.blob());
     const old = live.url;

@@ -1,7 +1,7 @@
 // Brass dashboard: the jobs table (thumbnails, filters, sorting) and the queue panel.
 
 import {
-  api, blobURL, el, framesText, getJSON, hooks, labelsOf, progressBar, route, seconds, view, when,
+  api, blobURL, el, framesText, getJSON, hooks, labelsOf, pictureURL, progressBar, route, seconds, view, when,
 } from "./core.js";
 
 const MAX_THUMBS = 200; // blob URLs kept for thumbnails
@@ -20,8 +20,7 @@ function thumbnail(job) {
     return img;
   }
   thumbs.set(job.id, undefined);
-  // a many-frame job's image is an archive: its preview (the last frame, scaled) instead
-  blobURL(job.frames ? `${job.links.self}/preview` : `${job.links.image}?format=png`)
+  blobURL(pictureURL(job))
     .then((url) => {
       thumbs.set(job.id, url);
       for (const node of document.querySelectorAll(`img[data-thumb="${job.id}"]`)) node.src = url;

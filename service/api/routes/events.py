@@ -33,7 +33,7 @@ from jobs.models import Job, JobNotFound
 from jobs.webhooks import Deliverer
 from service.api.deps import SettingsDep, StoreDep
 from service.api.routes.jobs import JobId
-from service.problems import Problem, scrub_paths
+from service.problems import Problem, job_not_found, scrub_paths
 from service.schemas import problem_responses
 from service.settings import Settings
 
@@ -192,9 +192,7 @@ async def job_events(
         else:
             await run_in_threadpool(store.get, job_id)
     except JobNotFound:
-        raise Problem(
-            404, f"no job with id {job_id!r}", type="job-not-found", title="Job not found"
-        ) from None
+        raise job_not_found(job_id) from None
     request.app.state.event_streams.admit()
     return _response(request, settings, _follow(request, after, job_id, first))
 

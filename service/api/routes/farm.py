@@ -17,10 +17,9 @@ from service.api.routes.jobs import (
     JobId,
     _is_json,
     _job_out,
-    _not_found,
     read_body,
 )
-from service.problems import Problem
+from service.problems import Problem, job_not_found
 from service.schemas import JobOut, problem_responses
 
 __all__ = ["router"]
@@ -97,7 +96,7 @@ async def set_priority(request: Request, job_id: JobId, store: StoreDep):
         try:
             return _job_out(request, store.set_priority(job_id, patch.priority))
         except JobNotFound:
-            raise _not_found(job_id) from None
+            raise job_not_found(job_id) from None
         except InvalidTransition as exc:  # its message names the job's state
             raise Problem(
                 409, str(exc), type="job-finished", title="Job already finished"
@@ -129,7 +128,7 @@ def retry_job(
             job_id, frames_only=frames == "failed", max_attempts=settings.max_attempts
         )
     except JobNotFound:
-        raise _not_found(job_id) from None
+        raise job_not_found(job_id) from None
     except NoFrames as exc:
         raise Problem(
             409, str(exc), type="job-has-no-frames", title="The job has no frames"

@@ -32,10 +32,10 @@ from jobs.models import JobNotFound, JobStatus
 from kernels.formats import FORMATS, normalize_format
 from kernels.scene import FieldError
 from service.api.deps import ImagesDep, SettingsDep, StoreDep
-from service.problems import Problem, scrub_paths
+from service.problems import Problem, job_not_found, scrub_paths
 from service.schemas import FrameLinks, FrameList, FrameOut, problem_responses
 
-__all__ = ["ARCHIVES", "VIDEOS", "JobId", "frames_answer", "load_frames", "router"]
+__all__ = ["ARCHIVES", "VIDEOS", "JobId", "frames_answer", "load_frames", "router", "stored_bytes"]
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -56,9 +56,7 @@ def load_frames(store, job_id: str):
     try:
         return store.get(job_id), store.frames(job_id)
     except JobNotFound:
-        raise Problem(
-            404, f"no job with id {job_id!r}", type="job-not-found", title="Job not found"
-        ) from None
+        raise job_not_found(job_id) from None
 
 
 def _out(paths, job_id: str, f) -> FrameOut:
@@ -113,13 +111,20 @@ def _frame_bytes(images, settings, job_id: str, f, fmt: str) -> bytes:
             type="image-not-ready",
             title="No image yet",
         )
+    expired = Problem(
+        410, f"frame {f.frame} of job {job_id} has expired", type="image-expired",
+        title="Image expired",
+    )  # fmt: skip
+    return stored_bytes(images, settings, f.image_key, fmt, expired)
+
+
+def stored_bytes(images, settings, key: str, fmt: str, expired: Problem) -> bytes:
+    """A stored image as ``fmt``: ``expired`` (a 410) once it is gone, 422 if too large
+    to convert (the server's ``max_convert_pixels``)."""
     try:
-        return images.get_bytes(f.image_key, fmt, max_pixels=settings.max_convert_pixels)
+        return images.get_bytes(key, fmt, max_pixels=settings.max_convert_pixels)
     except FileNotFoundError:
-        raise Problem(
-            410, f"frame {f.frame} of job {job_id} has expired", type="image-expired",
-            title="Image expired",
-        ) from None  # fmt: skip
+        raise expired from None
     except ImageTooLarge as exc:
         raise Problem(
             422, f"query.format: {exc} (the server's max_convert_pixels)",

@@ -11,7 +11,6 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from jobs.assets import check_scene_assets
-from jobs.images import ImageTooLarge
 from jobs.models import (
     IdempotencyConflict,
     InvalidCursor,
@@ -27,8 +26,8 @@ from kernels.scene import FieldError, Scene, SceneError, parse_scene
 from service.api import farm_params as farm
 from service.api.deps import AssetsDep, ImagesDep, SettingsDep, StoreDep
 from service.api.notify import NotifyUrl, check_notify_url
-from service.api.routes.frames import ARCHIVES, VIDEOS, frames_answer
-from service.problems import Problem, body_too_large, scrub_paths
+from service.api.routes.frames import ARCHIVES, VIDEOS, frames_answer, stored_bytes
+from service.problems import Problem, body_too_large, job_not_found, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
 
 __all__ = ["read_body", "router"]
@@ -149,15 +148,11 @@ def _image_format(name: str | None) -> str | None:
         ) from None
 
 
-def _not_found(job_id: str) -> Problem:
-    return Problem(404, f"no job with id {job_id!r}", type="job-not-found", title="Job not found")
-
-
 def _get(store, job_id: str) -> Job:
     try:
         return store.get(job_id)
     except JobNotFound:
-        raise _not_found(job_id) from None
+        raise job_not_found(job_id) from None
 
 
 def _queue(
@@ -411,17 +406,7 @@ def _still_bytes(job: Job, images, settings, fmt: str) -> bytes:
     )
     if job.expired or not job.image_key:
         raise expired
-    try:
-        return images.get_bytes(job.image_key, fmt, max_pixels=settings.max_convert_pixels)
-    except FileNotFoundError:
-        raise expired from None
-    except ImageTooLarge as exc:
-        raise Problem(
-            422,
-            f"query.format: {exc} (the server's max_convert_pixels)",
-            type="conversion-too-large",
-            title="Image too large to convert",
-        ) from None
+    return stored_bytes(images, settings, job.image_key, fmt, expired)
 
 
 @router.delete(
@@ -435,7 +420,7 @@ def cancel_job(request: Request, job_id: JobId, store: StoreDep):
     try:
         job = store.cancel(job_id)
     except JobNotFound:
-        raise _not_found(job_id) from None
+        raise job_not_found(job_id) from None
     except InvalidTransition:
         job = _get(store, job_id)
         raise Problem(
