@@ -29,9 +29,10 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
 
 def _running(store, job_id):
+    t = tasks_t.c
     return store.db.all(
-        sa.select(tasks_t.c.worker_id, tasks_t.c.attempt, tasks_t.c.progress).where(
-            tasks_t.c.job_id == job_id, tasks_t.c.status == "running"
+        sa.select(t.worker_id, t.attempt, t.progress).where(
+            t.job_id == job_id, t.status == "running", t.kind == "render"
         )
     )
 
@@ -42,10 +43,14 @@ def _tiles(store, job_id):
 
 
 def _kill_one_mid_task(store, job_id, workers) -> int:
-    """SIGKILL the worker of a running task once it is partly rendered; its attempt."""
+    """SIGKILL the worker of a running render once it is partly done; its attempt.
+
+    At most half done by its last heartbeat: the progress read is a heartbeat old,
+    and a worker killed after storing its image but before completing leaves that
+    image to the sweep of orphans (:mod:`jobs.housekeeping`), not run here."""
 
     def mid_task():
-        rows = [r for r in _running(store, job_id) if 0 < r.progress < 1]
+        rows = [r for r in _running(store, job_id) if 0 < r.progress <= 0.5]
         assert rows or not store.get(job_id).finished, store.get(job_id).error
         return rows[0] if rows else None
 
@@ -69,7 +74,10 @@ def _check_stored_once(store, images, job_id, killed: int) -> list:
     # tiles' images are deleted once assembled (just after the job succeeded): what is
     # left is one image per frame
     want = sorted(t.attempt for t in finals)
-    wait_for(lambda: stored() == want, timeout=30, what=f"only the frames' images {want}")
+    try:
+        wait_for(lambda: stored() == want, timeout=30, what=f"only the frames' images {want}")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; stored {stored()}, killed attempt {killed}") from None
     assert killed not in stored()
     outcomes = {c.attempt: c.outcome for c in store.claims(job_id)}
     assert outcomes[killed] == "expired"

@@ -143,6 +143,26 @@ def _js(driver, script: str):
     return driver.execute_script(script)
 
 
+def _fresh(action, tries: int = 20):
+    """``action()``, again if a live redraw replaced an element it had found: a
+    progress event may redraw the page between finding an element and using it."""
+    for _ in range(tries - 1):
+        try:
+            return action()
+        except StaleElementReferenceException:
+            time.sleep(0.1)
+    return action()
+
+
+def _clicked(element):
+    element.click()
+    return element
+
+
+def _click(driver, element_id: str) -> None:
+    _fresh(lambda: driver.find_element("id", element_id).click())
+
+
 def _shot(driver, name: str, tmp_path: Path) -> None:
     path = tmp_path / f"{name}.png"
     assert driver.save_screenshot(str(path))
@@ -220,7 +240,8 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     finally:
         http.delete(f"/v1/jobs/{running}")
     # the status filter asks the server for one status only; the text filter is local
-    browser.find_element("css selector", "#status-filter option[value='cancelled']").click()
+    option = "#status-filter option[value='cancelled']"
+    _fresh(lambda: browser.find_element("css selector", option).click())
     rows = "return [...document.querySelectorAll('#jobs tbody tr')].map(r => r.dataset.jobId)"
     _wait(browser, lambda d: _js(d, rows) == [running, cancelled])
     browser.find_element("id", "text-filter").send_keys(cancelled[:10])
@@ -273,30 +294,27 @@ def test_priority_cancel_and_retry_on_a_queued_jobs_page(browser, server, long_d
     try:
         browser.get(f"{server.url}/#/jobs/{queued}")
         _wait(browser, lambda d: d.find_elements("css selector", "#job[data-status='queued']"))
-        # A live event (the running job's progress) may redraw the page between
-        # finding the field and typing: then find it again and type again.
-        for _ in range(20):
-            try:
-                field = browser.find_element("id", "priority-input")
-                field.clear()
-                field.send_keys("7")
-                browser.find_element("id", "set-priority").click()
-                break
-            except StaleElementReferenceException:
-                time.sleep(0.1)
+
+        def set_priority():
+            field = browser.find_element("id", "priority-input")
+            field.clear()
+            field.send_keys("7")
+            browser.find_element("id", "set-priority").click()
+
+        _fresh(set_priority)
         if has_patch:
             _wait(browser, lambda d: http.get(f"/v1/jobs/{queued}").json()["priority"] == 7)
         else:
             _wait(browser, lambda d: "not available on this server (405)" in _js(d, message))
             assert http.get(f"/v1/jobs/{queued}").json()["priority"] == 0
 
-        browser.find_element("id", "cancel").click()
+        _click(browser, "cancel")
         _wait(browser, lambda d: _js(d, status) == "cancelled")
         assert http.get(f"/v1/jobs/{queued}").json()["status"] == "cancelled"
         assert not browser.find_element("id", "cancel").is_enabled()
         assert not browser.find_element("id", "set-priority").is_enabled()
 
-        browser.find_element("id", "retry").click()
+        _click(browser, "retry")
         if has_retry:
             _wait(browser, lambda d: _js(d, status) == "queued")
             assert http.get(f"/v1/jobs/{queued}").json()["status"] == "queued"
@@ -347,15 +365,8 @@ def test_a_rendering_jobs_page_shows_the_rows_so_far_and_leaves_a_typed_field_al
             -width // -(-max(width, long_doc["camera"]["height"]) // 512)
         )
         # Type a priority and leave it unsent while the page redraws around it.
-        # Until it has the focus, a redraw may replace the field between finding it
-        # and clicking it: then find it again.
-        for _ in range(20):
-            try:
-                field = browser.find_element("id", "priority-input")
-                field.click()
-                break
-            except StaleElementReferenceException:
-                time.sleep(0.1)
+        # Until it has the focus, a redraw may replace the field.
+        field = _fresh(lambda: _clicked(browser.find_element("id", "priority-input")))
         field.send_keys("\b\b\b12")
         bar = "return document.querySelector('#job progress').value"
         before = _js(browser, bar)
@@ -364,7 +375,7 @@ def test_a_rendering_jobs_page_shows_the_rows_so_far_and_leaves_a_typed_field_al
         typed = "return [document.activeElement.id, document.activeElement.value]"
         assert _js(browser, typed) == ["priority-input", "12"]
         assert browser.find_element("id", "priority-input") == field  # the same element
-        browser.find_element("id", "set-priority").click()
+        _click(browser, "set-priority")
         _wait(browser, lambda d: http.get(f"/v1/jobs/{running}").json()["priority"] == 12)
     finally:
         http.delete(f"/v1/jobs/{running}")
