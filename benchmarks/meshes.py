@@ -41,20 +41,18 @@ import statistics
 import sys
 import tempfile
 import time
-import warnings
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from benchmarks import mesh_models as mm
 from benchmarks.peers import povray
+from benchmarks.peers.embree import Embree
 from kernels.meshio import read_mesh
 from kernels.meshresolve import mesh_arrays
 from kernels.pack import device_scene, pack_scene
 from kernels.reference import _camera_rays
 from kernels.scene import Mesh, SceneLimits, check_limits, parse_scene
-from kernels.scene_arrays import apply_transform, normal_transform
 
 ROOT = Path(__file__).resolve().parents[1]
 BIG = SceneLimits(max_primitives=50_000_000, max_vertices=50_000_000)
@@ -122,33 +120,6 @@ def pixel_rays(scene) -> tuple[np.ndarray, np.ndarray]:
     return o.astype(np.float32), d.astype(np.float32)
 
 
-class Embree:
-    """One embreex scene over a world mesh; ``hits`` on ``threads`` Python threads."""
-
-    def __init__(self, triangles: np.ndarray, threads: int = 2):
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-
-        t = time.perf_counter()
-        self.scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(self.scene, np.ascontiguousarray(triangles, dtype=np.float32))
-        one = np.zeros((1, 3), np.float32)
-        self.scene.run(one, one + np.float32([0, 0, 1]))  # commits: builds its BVH
-        self.build_seconds = time.perf_counter() - t
-        self.pool = ThreadPoolExecutor(threads)
-        self.threads = threads
-
-    def hits(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Triangle index of the first hit of each ray, −1 for none."""
-        parts = np.array_split(np.arange(len(o)), self.threads)
-        runs = self.pool.map(lambda p: self.scene.run(o[p[0] : p[-1] + 1], d[p[0] : p[-1] + 1]),
-                             parts)  # fmt: skip
-        return np.concatenate(list(runs)).astype(np.int64)
-
-    def close(self) -> None:
-        self.pool.shutdown()
-
-
 def kernel_and_embree(renderer, scene, runs: int, embree: Embree | None) -> dict:
     """Kernel seconds and Embree's first-hit seconds, alternating, after a warm-up each."""
     o, d = pixel_rays(scene)
@@ -180,43 +151,10 @@ def kernel_and_embree(renderer, scene, runs: int, embree: Embree | None) -> dict
 # -- POV-Ray -------------------------------------------------------------------------
 
 
-def _rows(fmt: str, a: np.ndarray) -> str:
-    return ",\n".join(fmt.format(*r) for r in a.tolist())
-
-
-def _mesh2(mesh, texture: str) -> str:
-    """One mesh as POV-Ray's ``mesh2``: shared vertices (z negated), vertex normals if smooth."""
-    flip = np.array([1, 1, -1])
-    arr = mesh.arrays
-    faces = arr.faces[arr.kept]
-    text = [
-        f"mesh2 {{ vertex_vectors {{ {len(arr.vertices)},\n",
-        _rows("<{:.8g},{:.8g},{:.8g}>", apply_transform(mesh.transform, arr.vertices) * flip),
-    ]
-    if arr.normals is not None:
-        n = normal_transform(mesh.transform, arr.normals) * flip
-        text += [f"\n}} normal_vectors {{ {len(n)},\n", _rows("<{:.8g},{:.8g},{:.8g}>", n)]
-    text += [f"\n}} face_indices {{ {len(faces)},\n", _rows("<{},{},{}>", faces),
-             f"\n}} {texture} }}\n"]  # fmt: skip
-    return "".join(text)
-
-
-def mesh2_sdl(scene) -> str:
-    """POV-Ray SDL for a scene of world meshes, each a ``mesh2`` (as povray.py maps scenes)."""
-    with warnings.catch_warnings():  # the header's centre of no objects is only for suns
-        warnings.simplefilter("ignore", RuntimeWarning)
-        parts = [povray.scene_to_pov(scene.model_copy(update={"objects": []}))]
-    shadow = "" if scene.render.shadows else " no_shadow"
-    for i, mesh in enumerate(scene.objects):
-        parts.append(f"#declare T{i} = {povray._texture(scene.material(mesh.material))}\n")
-        parts.append(_mesh2(mesh, f"texture {{ T{i} }}{shadow}"))
-    return "".join(parts)
-
-
 def povray_time(scene) -> dict | None:
     if not povray.available():
         return None
-    t = povray.render(scene, threads=2, sdl=mesh2_sdl(scene))
+    t = povray.render(scene, threads=2, sdl=povray.mesh2_sdl(scene))
     return {"wall": t.wall_seconds, "parse": t.parse_seconds, "trace": t.trace_seconds}
 
 

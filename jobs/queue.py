@@ -21,7 +21,7 @@ from datetime import datetime
 
 import sqlalchemy as sa
 
-from jobs import routing, tasks
+from jobs import frame_info, routing, tasks
 from jobs.db import Database
 from jobs.events import emit_status
 from jobs.leases import end_claim
@@ -345,15 +345,15 @@ class JobQueue:
             emit_status(conn, job_id)
             return get_job(conn, job_id)
 
-    def frames(self, job_id: str) -> list[tasks.FrameInfo]:
+    def frames(self, job_id: str) -> list[frame_info.FrameInfo]:
         """The job's frames (a still job: one, ``frame`` None), each with its status,
-        from its tasks (:func:`jobs.tasks.frame_list`). :class:`JobNotFound` if none;
+        from its tasks (:func:`jobs.frame_info.frame_list`). :class:`JobNotFound` if none;
         a job stored before tasks existed and finished lists nothing."""
 
         def read(_):
             with self.db.read() as conn:
                 get_job(conn, job_id)
-                return tasks.frame_list(conn, job_id)
+                return frame_info.frame_list(conn, job_id)
 
         return self.db.run(read)
 
@@ -365,7 +365,7 @@ class JobQueue:
         def read(_):
             with self.db.read() as conn:
                 get_job(conn, job_id)
-                return tasks.frame_previews(conn, job_id, frame)
+                return frame_info.frame_previews(conn, job_id, frame)
 
         return self.db.run(read)
 

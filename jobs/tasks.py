@@ -38,11 +38,8 @@ from jobs.schema import jobs as jobs_t
 from jobs.schema import tasks as tasks_t
 
 __all__ = [
-    "FrameInfo",
     "Task",
     "claim_task",
-    "frame_list",
-    "frame_previews",
     "frames_done",
     "of_frame",
     "owned",
@@ -90,7 +87,7 @@ class Task:
 
 
 # Every column but the preview blob, which only GET /v1/jobs/{id}/preview reads.
-_ROW = [c for c in tasks_t.c if c.name != "preview"]
+TASK_COLUMNS = [c for c in tasks_t.c if c.name != "preview"]  # all but the preview blob
 # A frame's final task: its untiled render, or the assembly of its tiles.
 _FINAL = sa.or_(
     tasks_t.c.kind == "assemble", sa.and_(tasks_t.c.kind == "render", tasks_t.c.y0.is_(None))
@@ -151,7 +148,7 @@ def owned(job_id: str, attempt: int):
 
 def task_of(conn: Connection, job_id: str, attempt: int) -> Task | None:
     """The task claim ``(job_id, attempt)`` holds, if it still runs."""
-    row = conn.execute(sa.select(*_ROW).where(owned(job_id, attempt))).first()
+    row = conn.execute(sa.select(*TASK_COLUMNS).where(owned(job_id, attempt))).first()
     return None if row is None else _task(row)
 
 
@@ -250,7 +247,9 @@ def finish(conn, job_id: str, attempt: int, status: str, now, **values) -> Task 
     """End the running task of claim ``(job_id, attempt)`` as ``status`` (queued for
     a release or a deferral) with ``values``; the task as it was, or None if the
     attempt no longer holds it. The caller then calls :func:`settle`."""
-    row = conn.execute(sa.select(*_ROW).where(owned(job_id, attempt)).with_for_update()).first()
+    row = conn.execute(
+        sa.select(*TASK_COLUMNS).where(owned(job_id, attempt)).with_for_update()
+    ).first()
     if row is None:
         return None
     done = {"finished_at": now} if status in (_S, _F) else {"started_at": None}
@@ -448,59 +447,3 @@ def total_stats(parts: list[dict | None]) -> dict:
     if out.get("render_seconds"):
         out["mrays_per_s"] = out.get("rays", 0) / out["render_seconds"] / 1e6
     return out
-
-
-@dataclass(frozen=True)
-class FrameInfo:
-    """One frame of a job as ``GET /v1/jobs/{id}/frames`` lists it."""
-
-    frame: int | None
-    status: str
-    progress: float
-    attempts: int
-    image_key: str | None
-    error: str | None
-    stats: dict | None
-
-
-def frame_list(conn: Connection, job_id: str) -> list[FrameInfo]:
-    """The frames of ``job_id`` in order, each from its tasks: a tiled frame is
-    succeeded when assembled, failed or cancelled as its first such tile, running
-    while any of its tasks runs or is done."""
-    t = tasks_t.c
-    rows = conn.execute(sa.select(*_ROW).where(t.job_id == job_id).order_by(t.n)).all()
-    by_frame: dict = {}
-    for r in rows:
-        by_frame.setdefault(r.frame, []).append(r)
-    return [_frame_info(frame, parts) for frame, parts in by_frame.items()]
-
-
-def frame_previews(conn: Connection, job_id: str, frame: int | None) -> list:
-    """The ``preview`` column of the render tasks of ``frame``, top to bottom."""
-    t = tasks_t.c
-    stmt = sa.select(t.preview).where(of_frame(job_id, frame), t.kind == "render")
-    return list(conn.execute(stmt.order_by(t.n)).scalars())
-
-
-def _frame_info(frame, parts) -> FrameInfo:
-    renders = [p for p in parts if p.kind == "render"]
-    final = next((p for p in parts if p.kind == "assemble"), renders[0])
-    statuses = {p.status for p in parts}
-    if final.status == _S:
-        status = _S
-    elif bad := statuses & {_F, _C}:
-        status = _F if _F in bad else _C
-    elif statuses & {_R, _S}:
-        status = _R
-    else:
-        status = _Q
-    done = sum(1.0 if p.status == _S else p.progress if p.status == _R else 0.0 for p in renders)
-    return FrameInfo(
-        frame=frame,
-        status=status,
-        progress=1.0 if status == _S else done / len(renders),
-        attempts=sum(p.claims for p in parts),
-        image_key=final.image_key if status == _S else None,
-        error=next((p.error for p in parts if p.error), None),
-        stats=final.stats,
-    )

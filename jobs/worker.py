@@ -66,6 +66,10 @@ __all__ = ["Worker", "run_worker_process", "sweep_images"]
 log = logging.getLogger("brass.worker")
 
 
+def _or_default(value, default):
+    return default if value is None else value
+
+
 def _default_worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
 
@@ -141,36 +145,41 @@ class Worker(TaskProcessing):
         self.poll_seconds = float(poll_seconds)
         self.tile_rows = tile_rows
         self.limits = limits
-        self.heartbeat_seconds = (
-            min(0.25, self.lease_seconds / 4) if heartbeat_seconds is None else heartbeat_seconds
-        )
+        self.heartbeat_seconds = _or_default(heartbeat_seconds, min(0.25, self.lease_seconds / 4))
         self.preview_seconds = float(preview_seconds)  # jobs.preview
         self.shutdown_grace = float(shutdown_grace)
         self.image_ttl_seconds = image_ttl_seconds
         self.sweep_seconds = sweep_seconds
-        self._storage = StorageHealth(
-            lambda: image_dirs(self.images),
-            lambda problem: self.store.worker_problem(self.worker_id, problem),
-            base_seconds=storage_backoff_seconds,
-            max_seconds=max_storage_backoff_seconds,
-            name=self.worker_id,
-        )
-        self.idle_poll_seconds = (
-            max(2.0, self.poll_seconds) if idle_poll_seconds is None else idle_poll_seconds
-        )
-        self._registered = False
-        self._last_beat = 0.0  # monotonic time the registry last heard from us
+        self._storage = self._storage_health(storage_backoff_seconds, max_storage_backoff_seconds)
+        self.idle_poll_seconds = _or_default(idle_poll_seconds, max(2.0, self.poll_seconds))
         self._renderer = renderer
         self._own_renderer = renderer is None
         self.geometry = _geometry_cache(geometry_dir, geometry_cache_bytes)
         self.device_geometry_bytes = device_geometry_bytes
         self.error_estimate = error_estimate
-        # Stopping is plain attributes (no locks): request_stop runs in signal handlers.
+        self._init_state()
+
+    def _init_state(self) -> None:
+        """The run's state: registration, and stopping as plain attributes (no
+        locks: request_stop runs in signal handlers)."""
+        self._registered = False
+        self._last_beat = 0.0  # monotonic time the registry last heard from us
         self._stop_event = None  # run_forever's ``stop``
         self._stop_requested = False
         self._stop_immediate = False
         self._stop_seen: float | None = None  # monotonic time the stop was first seen
         self._next_sweep = 0.0
+
+    def _storage_health(self, base_seconds: float, max_seconds: float) -> StorageHealth:
+        """The image storage's health: while it is full or read-only, probed again
+        after ``base_seconds``, doubling up to ``max_seconds``."""
+        return StorageHealth(
+            lambda: image_dirs(self.images),
+            lambda problem: self.store.worker_problem(self.worker_id, problem),
+            base_seconds=base_seconds,
+            max_seconds=max_seconds,
+            name=self.worker_id,
+        )
 
     # -- the renderer ------------------------------------------------------------
 

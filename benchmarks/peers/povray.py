@@ -47,12 +47,14 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from kernels.scene import DirectionalLight, Mesh, Plane, Scene, Sphere, Triangle, parse_scene
+from kernels.scene_arrays import apply_transform, normal_transform
 
 POVRAY = "povray"
 
@@ -190,6 +192,42 @@ def render(
         if output is not None:
             shutil.copyfile(Path(tmp, "out.png"), output)
     return timing
+
+
+# -- meshes (benchmarks/meshes.py) ---------------------------------------------------
+
+
+def _rows(fmt: str, a: np.ndarray) -> str:
+    return ",\n".join(fmt.format(*r) for r in a.tolist())
+
+
+def _mesh2(mesh, texture: str) -> str:
+    """One mesh as POV-Ray's ``mesh2``: shared vertices (z negated), vertex normals if smooth."""
+    flip = np.array([1, 1, -1])
+    arr = mesh.arrays
+    faces = arr.faces[arr.kept]
+    text = [
+        f"mesh2 {{ vertex_vectors {{ {len(arr.vertices)},\n",
+        _rows("<{:.8g},{:.8g},{:.8g}>", apply_transform(mesh.transform, arr.vertices) * flip),
+    ]
+    if arr.normals is not None:
+        n = normal_transform(mesh.transform, arr.normals) * flip
+        text += [f"\n}} normal_vectors {{ {len(n)},\n", _rows("<{:.8g},{:.8g},{:.8g}>", n)]
+    text += [f"\n}} face_indices {{ {len(faces)},\n", _rows("<{},{},{}>", faces),
+             f"\n}} {texture} }}\n"]  # fmt: skip
+    return "".join(text)
+
+
+def mesh2_sdl(scene) -> str:
+    """POV-Ray SDL for a scene of world meshes, each a ``mesh2`` (as scene_to_pov maps the rest)."""
+    with warnings.catch_warnings():  # the header's centre of no objects is only for suns
+        warnings.simplefilter("ignore", RuntimeWarning)
+        parts = [scene_to_pov(scene.model_copy(update={"objects": []}))]
+    shadow = "" if scene.render.shadows else " no_shadow"
+    for i, mesh in enumerate(scene.objects):
+        parts.append(f"#declare T{i} = {_texture(scene.material(mesh.material))}\n")
+        parts.append(_mesh2(mesh, f"texture {{ T{i} }}{shadow}"))
+    return "".join(parts)
 
 
 def main(argv=None) -> int:

@@ -11,6 +11,8 @@ import pytest
 
 from benchmarks import icosphere_picture, meshes
 from benchmarks import mesh_models as mm
+from benchmarks.peers import povray
+from benchmarks.peers.embree import Embree
 from kernels.meshio import read_mesh
 
 
@@ -52,7 +54,7 @@ def test_kernel_and_embree_agree_on_hits(renderer):
     data = mm.mesh_files(ico, ("ply",))["ply"]
     doc["objects"][0]["asset"] = meshes.asset_id(data)
     scene = meshes.resolved_scene(doc, data, "ply")
-    peer = meshes.Embree(scene.objects[0].triangle_array())
+    peer = Embree(scene.objects[0].triangle_array())
     try:
         row = meshes.kernel_and_embree(renderer, scene, 1, peer)
     finally:
@@ -73,7 +75,7 @@ def test_povray_mesh2_renders(model):
     data = mm.mesh_files(model, ("ply",))["ply"]
     doc["objects"][0]["asset"] = meshes.asset_id(data)
     scene = meshes.resolved_scene(doc, data, "ply")
-    sdl = meshes.mesh2_sdl(scene)
+    sdl = povray.mesh2_sdl(scene)
     assert f"vertex_vectors {{ {len(model.vertices)}," in sdl
     assert f"face_indices {{ {model.triangles}," in sdl
     assert ("normal_vectors" in sdl) == (model.normals is not None)

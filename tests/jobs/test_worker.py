@@ -310,22 +310,24 @@ def one_tile_scene(renderer, seconds: float) -> dict:
 def test_a_tile_longer_than_the_lease_does_not_lose_the_job(
     live_store, images, renderer, background
 ):
-    """One tile of about 4 s on a 1 s lease, a second worker claiming all along: the
+    """One tile of about 5 s on a 2 s lease, a second worker claiming all along: the
     job is claimed once and succeeds (pyopencl releases the GIL in the kernel wait,
-    so the lease thread runs while the tile is in flight)."""
-    scene = one_tile_scene(renderer, 4.0)
+    so the lease thread runs while the tile is in flight). The lease is 2 s, not
+    less, so that a loaded machine's stalls of a second do not expire it."""
+    lease = 2.0
+    scene = one_tile_scene(renderer, 5.0)
     height = scene["camera"]["height"]
     job = submit(live_store, scene, max_attempts=1)
     counter = TileCounter(renderer)
-    worker = make_worker(live_store, images, counter, tile_rows=height, lease_seconds=1.0)
+    worker = make_worker(live_store, images, counter, tile_rows=height, lease_seconds=lease)
     thread = background(worker)
     wait_for(lambda: live_store.get(job.id).status is JobStatus.RUNNING)
     t0 = time.monotonic()
     while thread.is_alive():
-        other = live_store.claim("w-other", 1.0)  # reaps expired leases first
+        other = live_store.claim("w-other", lease)  # reaps expired leases first
         assert other is None, f"the job was taken up again after {time.monotonic() - t0:.1f} s"
         time.sleep(0.2)
-    assert len(counter.tiles) == 1 and time.monotonic() - t0 > 2 * 1.0  # it did outlast the lease
+    assert len(counter.tiles) == 1 and time.monotonic() - t0 > 2 * lease  # it outlasted the lease
     done = live_store.get(job.id)
     assert done.status is JobStatus.SUCCEEDED, done.error
     assert [(c.worker_id, c.outcome) for c in live_store.claims(job.id)] == [

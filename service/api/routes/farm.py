@@ -15,9 +15,9 @@ from service.api.deps import SettingsDep, StoreDep
 from service.api.routes.jobs import (
     MAX_PRIORITY,
     JobId,
-    _is_json,
     _job_out,
     read_body,
+    require_json,
 )
 from service.problems import Problem, job_not_found
 from service.schemas import JobOut, problem_responses
@@ -59,11 +59,7 @@ _PATCH_BODY = {
 
 
 async def _patch_body(request: Request) -> PriorityPatch:
-    if not _is_json(request.headers.get("content-type")):
-        raise Problem(
-            415, "send {\"priority\": n} with 'Content-Type: application/json'",
-            type="unsupported-media-type",
-        )  # fmt: skip
+    require_json(request, '{"priority": n}')
     body = await read_body(request, MAX_PATCH_BYTES, what="the PATCH body", setting="fixed")
     try:
         return PriorityPatch.model_validate_json(body)

@@ -30,7 +30,7 @@ from service.api.routes.frames import ARCHIVES, VIDEOS, frames_answer, stored_by
 from service.problems import Problem, body_too_large, job_not_found, scrub_paths
 from service.schemas import JobList, JobOut, problem_responses
 
-__all__ = ["read_body", "router"]
+__all__ = ["read_body", "require_json", "router"]
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -66,6 +66,16 @@ def _is_json(content_type: str | None) -> bool:
     return media == "application/json" or (
         media.startswith("application/") and media.endswith("+json")
     )
+
+
+def require_json(request: Request, what: str) -> None:
+    """415, saying to send ``what`` as JSON, unless the request's body is JSON."""
+    if not _is_json(request.headers.get("content-type")):
+        raise Problem(
+            415,
+            f"send {what} with 'Content-Type: application/json'",
+            type="unsupported-media-type",
+        )
 
 
 async def read_body(
@@ -239,12 +249,7 @@ async def submit_job(
     ] = True,
 ):  # fmt: skip
     """Submit a scene: it is validated, then queued (202, Location: the job)."""
-    if not _is_json(request.headers.get("content-type")):
-        raise Problem(
-            415,
-            "send the scene as JSON with 'Content-Type: application/json'",
-            type="unsupported-media-type",
-        )
+    require_json(request, "the scene as JSON")
     job_farm = farm.submit_values(name, labels, requires)
     if notify_url is not None:
         await run_in_threadpool(check_notify_url, settings, notify_url)
