@@ -31,6 +31,15 @@ function, compiled with the program, is part of the binary. Importing this modul
 turns the specialisation off (``POCL_WORK_GROUP_SPECIALIZATION=0`` unless set): the
 local size is fixed anyway, the speed measured the same (docs/benchmarks.md,
 "Latency"), and a program loaded from a binary then launches without compiling.
+
+Programs are built with ``-w``, the one warning option OpenCL defines: PoCL on a CPU
+without AVX-512 warns, for each function of the 16-lane packets, that a ``float16``
+argument "changes the ABI" (about 190 lines and "N warnings generated." on stderr a
+build; the code is correct, each vector in two AVX2 registers, and 16 lanes measured
+faster there than 8 on spheres). pyopencl would also turn any log of a build that
+succeeded into a ``CompilerWarning`` on stderr; this module ignores that warning
+and writes such a log to its ``brass.program`` logger at debug level. A failed build
+still raises, with its log.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ import logging
 import os
 import re
 import threading
+import warnings
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -51,6 +61,9 @@ from weakref import WeakKeyDictionary
 os.environ.setdefault("POCL_WORK_GROUP_SPECIALIZATION", "0")
 
 import pyopencl as cl  # noqa: E402
+
+# A successful build's log goes to the debug log (_compile), not to stderr.
+warnings.filterwarnings("ignore", category=cl.CompilerWarning)
 
 from kernels import abi  # noqa: E402
 from kernels.files import atomic_write  # noqa: E402
@@ -137,7 +150,8 @@ class Features:
         }
         # int() of a bool or a range-checked int: only digits reach the compiler
         options = [f"-D{name}={int(value)}" for name, value in flags.items() if value is not None]
-        return options + abi.constant_options(self.lanes)
+        # -w: no compiler warnings on the user's terminal (see the module's docstring)
+        return ["-w", *options, *abi.constant_options(self.lanes)]
 
     def describe(self, n_spheres: int, n_planes: int, n_triangles: int, n_lights: int,
                  shadows: bool, max_depth: int, spp: int, *, n_ellipsoids: int = 0,
@@ -313,7 +327,7 @@ def _load(ctx: cl.Context, pkey: ProgramKey, options: list[str]):
             discard(pkey.key)
             continue
         try:
-            program = cl.Program(ctx, [device], [binary]).build(options=options)
+            program = _compile(cl.Program(ctx, [device], [binary]), options)
         except cl.Error as exc:
             log.warning("program binary %s from the %s refused: %s", pkey.key, origin, exc)
             discard(pkey.key)
@@ -324,16 +338,29 @@ def _load(ctx: cl.Context, pkey: ProgramKey, options: list[str]):
     return None, None
 
 
+def _compile(program: cl.Program, options: list[str]) -> cl.Program:
+    """``program`` built with ``options`` (cl.Error if it fails); what the compiler
+    said of a build that succeeded is logged at debug level, a line per device."""
+    program = program.build(options=options)
+    if log.isEnabledFor(logging.DEBUG):
+        for device in program.get_info(cl.program_info.DEVICES):
+            text = program.get_build_info(device, cl.program_build_info.LOG)
+            if text.strip():
+                log.debug("build log on %s (%d lines):\n%s", device.name,
+                          text.count("\n") + 1, text.strip())  # fmt: skip
+    return program
+
+
 def _build(ctx: cl.Context, options: list[str]) -> tuple[cl.Program, str]:
     """The program for ``options``, from a binary if one is found, else compiled (and
     its binary saved for the next process)."""
     if len(ctx.devices) != 1:  # binaries are per device: compile for several
-        return cl.Program(ctx, kernel_source()).build(options=options), "built"
+        return _compile(cl.Program(ctx, kernel_source()), options), "built"
     pkey = ProgramKey.of(ctx.devices[0], options)
     program, origin = _load(ctx, pkey, options)
     if program is not None:
         return program, origin
-    program = cl.Program(ctx, kernel_source()).build(options=options)
+    program = _compile(cl.Program(ctx, kernel_source()), options)
     # Asking for the binary makes PoCL compile the generic work-group functions now,
     # which the first launch would otherwise do: no time is added to a render.
     (binary,) = program.get_info(cl.program_info.BINARIES)

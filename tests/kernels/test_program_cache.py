@@ -76,3 +76,26 @@ def test_the_key_names_device_driver_source_and_options():
     assert len(a.source_sha256) == 64 and a.options == "-DMAX_DEPTH=1"
     assert a.key != b.key and len(a.key) == 64
     assert a.key == ProgramKey.of(device, ["-DMAX_DEPTH=1"]).key
+
+
+@pytest.mark.timeout(120)
+def test_a_build_from_source_writes_nothing_to_stderr(tmp_path):
+    """A cold build (empty PoCL and binary caches) in a fresh process: the compiler's
+    warnings, which PoCL prints on a CPU without AVX-512, reach neither fd 2 nor
+    Python's warnings (``-w``, and pyopencl's CompilerWarning ignored)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "from kernels.render import Renderer\n"
+        "from tests.kernels.test_program_cache import scene\n"
+        "print(Renderer().render(scene(3)).stats['program'])\n"
+    )
+    env = {**os.environ, "POCL_CACHE_DIR": str(tmp_path / "pocl"), "PYTHONWARNINGS": "default"}
+    root = Path(__file__).resolve().parents[2]
+    res = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True,
+                         text=True, timeout=110)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "built" and res.stderr == ""

@@ -361,5 +361,7 @@ def test_kernel_parameters_come_from_the_abi_table(renderer):
 
 def test_build_options_are_numbers_only():
     for feats in (Features(), Features(fp64=True, robust=False), Features(packet=False)):
-        for option in feats.build_options():
+        quiet, *options = feats.build_options()
+        assert quiet == "-w"  # no compiler warnings on stderr (kernels.program)
+        for option in options:
             assert re.fullmatch(r"-D[A-Z0-9_]+=[0-9.e+-]+", option), option

@@ -159,6 +159,15 @@ def _clicked(element):
     return element
 
 
+def _text(within, selector: str) -> str:
+    return within.find_element("css selector", selector).text
+
+
+def _formats(driver) -> list[str]:
+    """The job page's image download buttons' formats, in order."""
+    return [b.get_attribute("data-format") for b in driver.find_elements("css selector", ".format")]
+
+
 def _click(driver, element_id: str) -> None:
     _fresh(lambda: driver.find_element("id", element_id).click())
 
@@ -215,7 +224,7 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     }})"""
     _wait(browser, lambda d: all(_js(d, loaded)))
     frames = f"tr[data-job-id='{animation}'] td:nth-child(6)"
-    assert browser.find_element("css selector", frames).text == "3 / 3"
+    assert _fresh(lambda: browser.find_element("css selector", frames).text) == "3 / 3"
     assert _js(browser, "return document.querySelector('#queue-finished').textContent") != "0"
     # sort by priority, highest first
     _js(browser, "document.querySelector(\"th[data-sort='priority']\").click()")
@@ -244,7 +253,7 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     _fresh(lambda: browser.find_element("css selector", option).click())
     rows = "return [...document.querySelectorAll('#jobs tbody tr')].map(r => r.dataset.jobId)"
     _wait(browser, lambda d: _js(d, rows) == [running, cancelled])
-    browser.find_element("id", "text-filter").send_keys(cancelled[:10])
+    _fresh(lambda: browser.find_element("id", "text-filter").send_keys(cancelled[:10]))
     _wait(browser, lambda d: _js(d, rows) == [cancelled])
 
     job = wait_job(http, ids[0])
@@ -252,15 +261,12 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     image = "const i = document.getElementById('job-image'); return !!i && i.naturalWidth"
     _wait(browser, lambda d: _js(d, image))
     assert _js(browser, image) == docs[0]["camera"]["width"]
-    kernel = browser.find_element("css selector", "#job-stats tr[data-key='kernel'] td").text
+    kernel = _fresh(lambda: _text(browser, "#job-stats tr[data-key='kernel'] td"))
     assert kernel == job["stats"]["kernel"]
-    error = browser.find_element("css selector", "#job-stats tr[data-key='error'] td").text
+    error = _fresh(lambda: _text(browser, "#job-stats tr[data-key='error'] td"))
     assert "of pixels beyond 2/255 of fp64 (95 % bound" in error  # stats.error, readable
-    formats = [
-        b.get_attribute("data-format") for b in browser.find_elements("css selector", ".format")
-    ]
-    assert formats == ["png", "exr", "tiff", "jpg"]
-    assert not browser.find_element("css selector", "#retry").is_enabled()  # succeeded
+    assert _fresh(lambda: _formats(browser)) == ["png", "exr", "tiff", "jpg"]
+    assert not _fresh(lambda: browser.find_element("id", "retry").is_enabled())  # succeeded
     browser.set_window_size(1280, 1000)  # the whole page: the stats end with the kernel
     try:
         _shot(browser, "dashboard-job", tmp_path)
@@ -271,10 +277,7 @@ def test_jobs_finish_in_the_table_and_on_their_page_with_their_images(
     browser.get(f"{server.url}/#/jobs/{animation}")
     _wait(browser, lambda d: _js(d, image) == 64)
     _wait(browser, lambda d: len(d.find_elements("css selector", "#frames tbody tr")) == 3)
-    formats = [
-        b.get_attribute("data-format") for b in browser.find_elements("css selector", ".format")
-    ]
-    assert formats == ["png", "exr", "mp4", "webm"]
+    assert _fresh(lambda: _formats(browser)) == ["png", "exr", "mp4", "webm"]
     _no_errors(browser)
 
 
@@ -311,8 +314,8 @@ def test_priority_cancel_and_retry_on_a_queued_jobs_page(browser, server, long_d
         _click(browser, "cancel")
         _wait(browser, lambda d: _js(d, status) == "cancelled")
         assert http.get(f"/v1/jobs/{queued}").json()["status"] == "cancelled"
-        assert not browser.find_element("id", "cancel").is_enabled()
-        assert not browser.find_element("id", "set-priority").is_enabled()
+        assert not _fresh(lambda: browser.find_element("id", "cancel").is_enabled())
+        assert not _fresh(lambda: browser.find_element("id", "set-priority").is_enabled())
 
         _click(browser, "retry")
         if has_retry:
@@ -442,13 +445,17 @@ def test_the_workers_page_lists_the_workers_and_marks_a_lost_one(
     browser.get(f"{server.url}/#/workers")
     row = f"tr[data-worker-id='{worker['id']}'][data-state='active']"
     _wait(browser, lambda d: d.find_elements("css selector", row))
-    cells = [c.text for c in browser.find_elements("css selector", f"{row} td")]
+    cells = _fresh(lambda: [c.text for c in browser.find_elements("css selector", f"{row} td")])
     assert cells[1] == worker["host"] and cells[2] == (worker["device"] or "—")
     assert int(cells[6]) >= 1 and cells[7].endswith("s ago")
     _wait(browser, lambda d: d.find_elements("css selector", "tr.lost[data-state='lost']"))
-    (marked,) = browser.find_elements("css selector", "tr[data-state='lost']")
-    assert f":{doomed.proc.pid}:" in marked.get_attribute("data-worker-id")
-    assert marked.find_element("css selector", ".state-lost").text == "LOST"
+
+    def lost_row():
+        (marked,) = browser.find_elements("css selector", "tr[data-state='lost']")
+        return marked.get_attribute("data-worker-id"), _text(marked, ".state-lost")
+
+    worker_id, state = _fresh(lost_row)
+    assert f":{doomed.proc.pid}:" in worker_id and state == "LOST"
     _shot(browser, "dashboard-workers", tmp_path)
     _no_errors(browser)
 
