@@ -89,7 +89,7 @@ kernel void pow_double8(global const double *x, global double *y, double n) {
 
 def pow_table(renderer: Renderer, runs: int) -> None:
     ctx, queue = renderer.context, renderer.queue
-    prog = cl.Program(ctx, POW_SRC).build()
+    prog = cl.Program(ctx, POW_SRC).build(options=["-w"])  # as kernels.program builds
     n_lanes = 16 * 131072
     x = np.random.default_rng(0).uniform(0, 1, n_lanes).astype(np.float32)
     mf = cl.mem_flags

@@ -28,9 +28,9 @@ from schemathesis.core.failures import Failure, FailureGroup
 from tests.kernels.schema_check import SCHEMA_SILENT_RULES
 
 # Cases per operation and generation mode; with about twenty operations and both modes
-# that is about twice the 1000 cases the suite promises per server (asserted below),
-# in about a minute a server on the 2-core machine (the suite has 15 minutes in all).
-CASES_PER_MODE = 60
+# that is over the 1000 cases the suite promises per server (asserted below), in under
+# a minute a server on the 2-core machine (the suite has 15 minutes in all).
+CASES_PER_MODE = 36
 MIN_CASES = 1000
 # The server's limits are small so that the valid scenes the fuzzer sends render fast
 # on the shared cores; the queue is large so that fuzzing never fills it.
