@@ -87,7 +87,7 @@ class Task:
 
 
 # Every column but the preview blob, which only GET /v1/jobs/{id}/preview reads.
-TASK_COLUMNS = [c for c in tasks_t.c if c.name != "preview"]  # all but the preview blob
+TASK_COLUMNS = [c for c in tasks_t.c if c.name != "preview"]
 # A frame's final task: its untiled render, or the assembly of its tiles.
 _FINAL = sa.or_(
     tasks_t.c.kind == "assemble", sa.and_(tasks_t.c.kind == "render", tasks_t.c.y0.is_(None))

@@ -340,7 +340,7 @@ def _load(ctx: cl.Context, pkey: ProgramKey, options: list[str]):
 
 def _compile(program: cl.Program, options: list[str]) -> cl.Program:
     """``program`` built with ``options`` (cl.Error if it fails); what the compiler
-    said of a build that succeeded is logged at debug level, a line per device."""
+    said of a build that succeeded is logged at debug level, one entry per device."""
     program = program.build(options=options)
     if log.isEnabledFor(logging.DEBUG):
         for device in program.get_info(cl.program_info.DEVICES):
