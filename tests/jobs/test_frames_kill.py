@@ -27,12 +27,16 @@ from tests.service.conftest import launch_worker
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
+# Progress after every 8 rows, written at most every 50 ms: a task is seen rendering
+# (progress > 0) well before it ends.
+WORKER_ENV = {"BRASS_TILE_ROWS": "8", "BRASS_HEARTBEAT_SECONDS": "0.05"}
+
 
 def _running(store, job_id):
     t = tasks_t.c
     return store.db.all(
-        sa.select(t.worker_id, t.attempt, t.progress).where(
-            t.job_id == job_id, t.status == "running", t.kind == "render"
+        sa.select(t.worker_id, t.attempt).where(
+            t.job_id == job_id, t.status == "running", t.kind == "render", t.progress > 0
         )
     )
 
@@ -42,23 +46,37 @@ def _tiles(store, job_id):
     return store.db.all(sa.select(t.seq).where(t.job_id == job_id, t.kind == "render"))
 
 
+def _stored_by(store, job_id, attempt) -> bool:
+    i = images_t.c
+    return bool(store.db.all(sa.select(i.attempt).where(i.job_id == job_id, i.attempt == attempt)))
+
+
 def _kill_one_mid_task(store, job_id, workers) -> int:
-    """SIGKILL the worker of a running render once it is partly done; its attempt.
+    """SIGKILL the worker of a running render that has not stored its image; its attempt.
 
-    At most half done by its last heartbeat: the progress read is a heartbeat old,
-    and a worker killed after storing its image but before completing leaves that
-    image to the sweep of orphans (:mod:`jobs.housekeeping`), not run here."""
+    Each candidate is frozen (SIGSTOP) before it is checked, so what the check reads
+    stays true until the kill: the task still running under that attempt, and no
+    image of it committed (an uncommitted write dies with the process). A worker
+    killed after storing its image leaves it to the sweep of orphans
+    (:mod:`jobs.housekeeping`), which is not run here."""
+    pids = {w.proc.pid for w in workers}
 
-    def mid_task():
-        rows = [r for r in _running(store, job_id) if 0 < r.progress <= 0.5]
-        assert rows or not store.get(job_id).finished, store.get(job_id).error
-        return rows[0] if rows else None
+    def frozen_mid_task():
+        for row in _running(store, job_id):
+            pid = int(row.worker_id.split(":")[1])
+            assert pid in pids, row.worker_id
+            os.kill(pid, signal.SIGSTOP)
+            if any(r.attempt == row.attempt for r in _running(store, job_id)) and not (
+                _stored_by(store, job_id, row.attempt)
+            ):
+                return pid, row.attempt
+            os.kill(pid, signal.SIGCONT)
+        assert not store.get(job_id).finished, store.get(job_id).error
+        return None
 
-    victim = wait_for(mid_task, timeout=120, interval=0.05, what="a task partly rendered")
-    pid = int(victim.worker_id.split(":")[1])
-    assert pid in {w.proc.pid for w in workers}
+    pid, attempt = wait_for(frozen_mid_task, timeout=120, interval=0.05, what="a task rendering")
     os.kill(pid, signal.SIGKILL)
-    return victim.attempt
+    return attempt
 
 
 def _check_stored_once(store, images, job_id, killed: int) -> list:
@@ -93,13 +111,11 @@ def _check_stored_once(store, images, job_id, killed: int) -> list:
 @pytest.fixture
 def three_workers(pg_schema_url, tmp_path):
     store = JobStore(pg_schema_url)
-    workers = [
-        launch_worker(pg_schema_url, tmp_path / f"w{i}", env={"BRASS_TILE_ROWS": "16"})
-        for i in range(3)
-    ]
+    workers = [launch_worker(pg_schema_url, tmp_path / f"w{i}", env=WORKER_ENV) for i in range(3)]
     yield store, workers
     for w in workers:
         if w.proc.poll() is None:
+            w.proc.send_signal(signal.SIGCONT)  # one a failed test left frozen
             w.proc.send_signal(signal.SIGTERM)
     for w in workers:
         w.proc.wait(60)
@@ -109,7 +125,7 @@ def three_workers(pg_schema_url, tmp_path):
 def test_a_killed_worker_loses_no_frame_and_stores_none_twice(three_workers, tmp_path, renderer):
     pytest.importorskip("kernels.animation")
     store, workers = three_workers
-    doc = calibrated_scene(renderer, 1.0, tile_rows=16)  # about 1 s a frame
+    doc = calibrated_scene(renderer, 1.0, tile_rows=8)  # about 1 s a frame
     doc["frames"] = {"start": 1, "end": 9, "step": 1}
     doc["animate"] = [{"path": "objects[0].center", "keys": [[1, [-1, 0, 0]], [9, [1, 0, 0]]]}]
     job = submit(store, doc, output_format="png", max_attempts=3)
@@ -125,7 +141,7 @@ def test_tile_assembly_survives_a_killed_worker(three_workers, tmp_path, rendere
     from kernels.scene import parse_scene
 
     store, workers = three_workers
-    doc = calibrated_scene(renderer, 3.0, tile_rows=16)  # about 3 s in all
+    doc = calibrated_scene(renderer, 3.0, tile_rows=8)  # about 3 s in all
     height = doc["camera"]["height"]
     job = submit(store, doc, output_format="exr", tiled=True, tile_rows=height // 6)
     killed = _kill_one_mid_task(store, job.id, workers)
