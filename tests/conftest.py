@@ -1,9 +1,15 @@
-"""Fixtures shared by every test package: paths, the OpenCL renderer, PostgreSQL.
+"""Fixtures shared by every test package: paths, the OpenCL renderer, PostgreSQL; and
+the ``--serial`` option.
 
 PostgreSQL tests need ``BRASS_TEST_POSTGRES_URL`` (``.ci/run`` starts a throwaway
 cluster with ``scripts/start-postgres`` and exports it). Without it they are skipped,
 with the reason, except under CI (``CI`` set), where they fail: CI must never pass by
 skipping them.
+
+``scripts/test`` runs the suite in two processes (pytest-xdist, ``-n 2 --serial=exclude``)
+and then the tests marked ``serial`` alone (``--serial=only``): those restart the shared
+PostgreSQL, or hold a render to a bound in seconds that the other process's load would
+break.
 """
 
 from __future__ import annotations
@@ -19,6 +25,44 @@ EXAMPLES = ROOT / "examples"
 # The contract's example scenes live beside the checkout (../shared/scenes);
 # examples/ holds the project's own copies, so tests run from a bare clone too.
 SHARED_SCENES = ROOT.parent / "shared" / "scenes"
+
+SERIAL_MODES = ("include", "exclude", "only")
+
+ACCURACY_ROW = "brass-accuracy"
+"""The ``user_properties`` key of a kernel-vs-reference row (tests/kernels/conftest.py)."""
+_accuracy_rows: list[tuple] = []
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--serial",
+        choices=SERIAL_MODES,
+        default="include",
+        help="the tests marked serial: run them with the rest (include, the default), "
+        "leave them out (exclude: what a parallel run, -n, needs) or run only them",
+    )
+
+
+def pytest_configure(config):
+    parallel = config.getoption("numprocesses", None) and not hasattr(config, "workerinput")
+    if parallel and config.getoption("serial") == "include":
+        raise pytest.UsageError(
+            "-n runs tests side by side, and the tests marked serial must run alone: "
+            "add --serial=exclude, then run them with --serial=only (as scripts/test does)"
+        )
+
+
+def pytest_collection_modifyitems(config, items):
+    mode = config.getoption("serial")
+    if mode == "include":
+        return
+    only = mode == "only"
+    keep, drop = [], []
+    for item in items:
+        (keep if (item.get_closest_marker("serial") is not None) == only else drop).append(item)
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = keep
 
 
 @pytest.fixture(scope="session")
@@ -84,3 +128,30 @@ def pg_schema_url(postgres_url, pg_admin):
             conn.exec_driver_sql(f"DROP SCHEMA {name} CASCADE")
     except Exception as exc:  # a killed process's session still holds a lock: leave it
         print(f"could not drop test schema {name}: {exc}")
+
+
+def pytest_runtest_logreport(report):
+    # The teardown report carries every property the test added; under xdist it is
+    # the worker's report, relayed to this process.
+    if report.when == "teardown":
+        rows = (tuple(row) for key, row in report.user_properties if key == ACCURACY_ROW)
+        _accuracy_rows.extend(rows)
+
+
+def _case(row: tuple) -> str:
+    return row[0]
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not _accuracy_rows:
+        return
+    tr = terminalreporter
+    tr.section("kernel vs float64 reference")
+    tr.write_line(
+        f"{'case':34} {'variant':26} {'max err':>9} {'>2/255':>8} {'hit/miss':>8} {'NaN':>4}"
+    )
+    # by case, whichever process ran it first: the same table run after run
+    for case, variant, max_err, beyond, hit_miss, nans in sorted(_accuracy_rows, key=_case):
+        tr.write_line(
+            f"{case:34} {variant:26} {max_err:9.2e} {beyond:8.3%} {hit_miss:8.3%} {nans:4d}"
+        )

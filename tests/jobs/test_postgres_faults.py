@@ -69,6 +69,7 @@ def restartable(postgres_url):
 
 
 @pytest.mark.slow
+@pytest.mark.serial  # the restart drops every other test's connections
 def test_sigkill_workers_and_restart_postgres_lose_no_job(
     pg_schema_url, restartable, renderer, tmp_path: Path
 ):

@@ -307,6 +307,7 @@ def one_tile_scene(renderer, seconds: float) -> dict:
 
 
 @pytest.mark.slow
+@pytest.mark.serial  # a starved lease thread would lose the lease the test is about
 def test_a_tile_longer_than_the_lease_does_not_lose_the_job(
     live_store, images, renderer, background
 ):
@@ -335,6 +336,7 @@ def test_a_tile_longer_than_the_lease_does_not_lose_the_job(
     ]
 
 
+@pytest.mark.serial  # the tile's size is measured, and held to 1.5 s
 def test_a_cancel_lands_within_about_one_automatic_tile(
     live_store, images, renderer, background, slow_scene
 ):

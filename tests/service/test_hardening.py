@@ -100,6 +100,8 @@ def test_allowed_hosts_from_the_environment(monkeypatch, tmp_path):
         (secrets.token_hex(32), True),
         (secrets.token_urlsafe(32), True),
     ],
+    # fixed ids: every xdist worker must collect the same test names
+    ids=["one-char", "64-same", "hex16", "urlsafe24", "40-and-symbols", "hex32", "urlsafe32"],
 )
 def test_token_strength_beyond_loopback(token, ok):
     settings = Settings(host="0.0.0.0", token=token)
