@@ -67,7 +67,7 @@ def coverage(renderer: Renderer, width: int, height: int) -> list[dict]:
     return rows
 
 
-def cost(renderer: Renderer, runs: int = 3) -> list[dict]:
+def cost(renderer: Renderer, runs: int = 7) -> list[dict]:
     rows = []
     for name, scene in [("seed", brass_sphere()), ("100 spheres", many_spheres(100))]:
         renderer.render(scene)

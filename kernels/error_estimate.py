@@ -121,6 +121,20 @@ def grid_sample(width: int, height: int, block: int, seed: int) -> np.ndarray:
     return y * width + x
 
 
+def _gather(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """The (..., 3) values at flat pixel indices ``pixels`` of an (h, w, 3) image.
+
+    ``np.take`` along the first axis: fancy indexing (``flat[pixels]``) copies each
+    3-value row on its own, 17x slower here (4.6 against 0.27 ms for a 1080p grid)."""
+    return np.take(image.reshape(-1, 3), pixels, axis=0)
+
+
+def _finite(v: np.ndarray) -> np.ndarray:
+    """bool (...): all three channels of (..., 3) ``v`` finite (or their sum
+    overflows: then not). Elementwise adds, 6x faster than ``sum(axis=-1)``."""
+    return np.isfinite(v[..., 0] + v[..., 1] + v[..., 2])
+
+
 def _shown(v: np.ndarray) -> np.ndarray:
     """float32 display values, NaN as 0 (clip takes the infinities to 0 and 1)."""
     v = v.astype(np.float32, copy=False)
@@ -149,8 +163,8 @@ def edge_blocks(image: np.ndarray, grid: np.ndarray, block: int, threshold: floa
     """(by, bx) of the blocks :func:`_blocks_apart` marks from the grid pixels alone."""
     height, width = image.shape[:2]
     nbx, nby = -(-width // block), -(-height // block)
-    samples = image.reshape(-1, 3)[grid.reshape(nby, nbx)]  # grid is block-row-major
-    finite = np.isfinite(samples.sum(axis=2))
+    samples = _gather(image, grid.reshape(nby, nbx))  # grid is block-row-major
+    finite = _finite(samples)
     shown = _shown(samples)
     return np.nonzero(_blocks_apart(shown, finite, np.float32(threshold)))
 
@@ -218,9 +232,9 @@ def error_stats(image: np.ndarray, pixels: np.ndarray, values: np.ndarray,
                 rest: int, edge_pixels: int, edge_population: int) -> dict:  # fmt: skip
     """The estimate from the fp64 ``values`` at ``pixels``: the first ``rest`` are the
     rest stratum's sample, the next ``edge_pixels`` the edge stratum's."""
-    ours = image.reshape(-1, 3)[pixels]
+    ours = _gather(image, pixels)
     diff = np.abs(_shown(ours) - _shown(values))  # float32: the difference of two floats
-    diff[~np.isfinite(ours.sum(axis=1))] = 1.0
+    diff[~_finite(ours)] = 1.0
     err = _channel_max(diff).astype(np.float64)
     total = image.shape[0] * image.shape[1]
     strata = {

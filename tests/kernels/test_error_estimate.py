@@ -86,6 +86,18 @@ def test_the_edge_sample_lies_in_the_edge_blocks(renderer):
     assert len(rest) + len(blocks) == len(grid)
 
 
+def test_a_sampled_pixel_with_any_channel_not_finite_is_bad():
+    image = np.zeros((4, 8, 3), np.float32)
+    image[0, 1, 0], image[0, 2, 1], image[0, 3, 2] = np.nan, np.inf, -np.inf
+    image[0, 4, 0] = 3e38  # finite, though its display value is 1
+    pixels = np.arange(8)  # the first row, all in the rest stratum
+    values = np.zeros((8, 3))  # the fp64 kernel's: every pixel black
+    values[4, 0] = 1.0
+    stats = error_stats(image, pixels, values, rest=8, edge_pixels=0, edge_population=0)
+    # -inf shows as 0 (as the fp64 value), NaN as 0: bad for not being finite
+    assert stats["strata"]["rest"]["bad"] == 3 and stats["max_diff"] == 1.0
+
+
 def test_upper_bound_is_clopper_pearson():
     # 0 of n: the bound solves (1 - p)^n = 1 - confidence
     assert upper_bound(0, 1000, 0.975) == pytest.approx(1 - 0.025 ** (1 / 1000), rel=1e-9)
