@@ -57,14 +57,14 @@ class Faces:
         if arr.normals is not None:
             normals = _columns(obj.transform, arr.normals, normals=True)
         return cls(_columns(obj.transform, arr.vertices),
-                   np.ascontiguousarray(arr.faces[arr.kept].T), normals)  # fmt: skip
+                   np.ascontiguousarray(arr.kept_faces().T), normals)  # fmt: skip
 
     @classmethod
     def shape(cls, arr: MeshArrays) -> Faces:
         """A shape's faces in its own (object) space, for instancing."""
         normals = None if arr.normals is None else _columns(None, arr.normals, normals=True)
         return cls(_columns(None, arr.vertices),
-                   np.ascontiguousarray(arr.faces[arr.kept].T), normals)  # fmt: skip
+                   np.ascontiguousarray(arr.kept_faces().T), normals)  # fmt: skip
 
 
 def triangle_rows(faces: list[Faces], shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

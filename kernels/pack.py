@@ -306,9 +306,9 @@ def device_scene(packed: Packed, real, *, bvh: bool, shapes=None) -> DeviceScene
         v[:, 1] += v[:, 0]
         v[:, 2] += v[:, 0]
         order, boxes, link = _bvh_for(v.min(axis=1), v.max(axis=1), real)
-        tris, t_ids, t_mat = tris[order], t_ids[order], t_mat[order]
+        tris, t_ids, t_mat = np.take(tris, order, axis=0), t_ids[order], t_mat[order]
         if len(corners):
-            corners = corners[order]
+            corners = np.take(corners, order, axis=0)
         arrays["triangle_box"], arrays["triangle_link"] = boxes, link
     arrays.update(
         spheres=spheres, sphere_mat=s_mat, planes=packed.planes.astype(real),

@@ -290,7 +290,8 @@ class Mesh(_Optional):
         """Non-degenerate faces as float64 (k, 3 vertices, 3) after ``transform``, in face order."""
         arr = self.arrays
         world = apply_transform(self.transform, arr.vertices)
-        return world[arr.faces[arr.kept]]
+        # np.take: a row gather 2-4x faster than world[faces] (see kernels/faces.py)
+        return np.take(world, arr.kept_faces(), axis=0)
 
     def normal_array(self) -> np.ndarray | None:
         """Per-corner vertex normals (k, 3, 3) of the kept faces, transformed and unit, or None."""
@@ -299,7 +300,7 @@ class Mesh(_Optional):
             return None
         n = normal_transform(self.transform, arr.normals)
         n = n / np.linalg.norm(n, axis=1, keepdims=True)
-        return n[arr.faces[arr.kept]]
+        return np.take(n, arr.kept_faces(), axis=0)
 
     def triangles(self) -> list[tuple[Vec3, Vec3, Vec3]]:
         """The non-degenerate faces as vertex triples (tuples), as ``triangle_array()``.

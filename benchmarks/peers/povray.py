@@ -205,7 +205,7 @@ def _mesh2(mesh, texture: str) -> str:
     """One mesh as POV-Ray's ``mesh2``: shared vertices (z negated), vertex normals if smooth."""
     flip = np.array([1, 1, -1])
     arr = mesh.arrays
-    faces = arr.faces[arr.kept]
+    faces = arr.kept_faces()
     text = [
         f"mesh2 {{ vertex_vectors {{ {len(arr.vertices)},\n",
         _rows("<{:.8g},{:.8g},{:.8g}>", apply_transform(mesh.transform, arr.vertices) * flip),
