@@ -290,7 +290,8 @@ class Mesh(_Optional):
         """Non-degenerate faces as float64 (k, 3 vertices, 3) after ``transform``, in face order."""
         arr = self.arrays
         world = apply_transform(self.transform, arr.vertices)
-        # np.take: a row gather 2-4x faster than world[faces] (see kernels/faces.py)
+        # np.take: the same row gather as world[faces], 2-4x faster (docs/benchmarks.md,
+        # "Row gathers with np.take")
         return np.take(world, arr.kept_faces(), axis=0)
 
     def normal_array(self) -> np.ndarray | None:
